@@ -1,0 +1,130 @@
+//! Gaussian primitives as 3DGS stores them: raw (pre-activation) parameters in structure-of-arrays
+//! form, the way they are trained and saved (INRIA `GaussianModel`, gsplat).
+
+use crate::error::{Result, SplatError};
+use crate::real::Real;
+
+/// Highest SH degree supported (gsplat supports 0 to 4).
+pub const MAX_SH_DEGREE: usize = 4;
+
+/// Number of SH coefficients per channel for a degree: `(degree + 1)^2`.
+pub fn num_sh_coeffs(degree: usize) -> usize {
+    (degree + 1) * (degree + 1)
+}
+
+/// A set of N Gaussians with raw parameters.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Gaussians<T: Real> {
+    /// World-space centres, `[N, 3]`.
+    pub means: Vec<T>,
+    /// Rotation quaternions (w, x, y, z), not necessarily unit length, `[N, 4]`.
+    pub quats_wxyz: Vec<T>,
+    /// Log standard deviations per axis, `[N, 3]`.
+    pub log_scales: Vec<T>,
+    /// Opacity logits (opacity = sigmoid), `[N]`.
+    pub opacity_logits: Vec<T>,
+    /// SH coefficients, basis-major with RGB innermost, `[N, K, 3]`, K = (degree+1)^2.
+    pub sh: Vec<T>,
+    /// SH degree, 0 to 4.
+    pub sh_degree: usize,
+}
+
+impl<T: Real> Gaussians<T> {
+    /// An empty set of the given SH degree.
+    pub fn empty(sh_degree: usize) -> Self {
+        Gaussians {
+            sh_degree,
+            ..Default::default()
+        }
+    }
+
+    /// Number of Gaussians.
+    pub fn len(&self) -> usize {
+        self.opacity_logits.len()
+    }
+
+    /// Whether there are no Gaussians.
+    pub fn is_empty(&self) -> bool {
+        self.opacity_logits.is_empty()
+    }
+
+    /// SH coefficients per channel, K.
+    pub fn num_coeffs(&self) -> usize {
+        num_sh_coeffs(self.sh_degree)
+    }
+
+    /// Checks every array length against N and the SH degree, and that all values are finite.
+    pub fn validate(&self) -> Result<()> {
+        if self.sh_degree > MAX_SH_DEGREE {
+            return Err(SplatError::ShDegree(self.sh_degree));
+        }
+        let n = self.len();
+        let k = self.num_coeffs();
+        let checks: [(&str, &Vec<T>, usize, &str); 4] = [
+            ("means", &self.means, 3, "[N, 3]"),
+            ("quats_wxyz", &self.quats_wxyz, 4, "[N, 4]"),
+            ("log_scales", &self.log_scales, 3, "[N, 3]"),
+            ("sh", &self.sh, 3 * k, "[N, K, 3]"),
+        ];
+        for (name, v, per, shape) in checks {
+            if v.len() != n * per {
+                return Err(SplatError::shape(
+                    name,
+                    format!("{shape} with N={n}, K={k}: {} values", n * per),
+                    format!("{} values", v.len()),
+                ));
+            }
+        }
+        for (name, v) in [
+            ("means", &self.means),
+            ("quats_wxyz", &self.quats_wxyz),
+            ("log_scales", &self.log_scales),
+            ("opacity_logits", &self.opacity_logits),
+            ("sh", &self.sh),
+        ] {
+            if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+                return Err(SplatError::NonFinite {
+                    what: name.to_string(),
+                    index,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The same Gaussians in another scalar type.
+    pub fn cast<U: Real>(&self) -> Gaussians<U> {
+        let c = |v: &Vec<T>| v.iter().map(|x| U::c(x.f64())).collect::<Vec<U>>();
+        Gaussians {
+            means: c(&self.means),
+            quats_wxyz: c(&self.quats_wxyz),
+            log_scales: c(&self.log_scales),
+            opacity_logits: c(&self.opacity_logits),
+            sh: c(&self.sh),
+            sh_degree: self.sh_degree,
+        }
+    }
+
+    /// Appends the Gaussians of `other` (same SH degree required).
+    pub fn extend(&mut self, other: &Gaussians<T>) -> Result<()> {
+        if other.sh_degree != self.sh_degree {
+            return Err(SplatError::shape(
+                "sh_degree",
+                self.sh_degree,
+                other.sh_degree,
+            ));
+        }
+        self.means.extend_from_slice(&other.means);
+        self.quats_wxyz.extend_from_slice(&other.quats_wxyz);
+        self.log_scales.extend_from_slice(&other.log_scales);
+        self.opacity_logits.extend_from_slice(&other.opacity_logits);
+        self.sh.extend_from_slice(&other.sh);
+        Ok(())
+    }
+}
+
+/// Logistic sigmoid.
+#[inline(always)]
+pub fn sigmoid<T: Real>(x: T) -> T {
+    T::one() / (T::one() + (-x).exp())
+}

@@ -1,0 +1,31 @@
+//! `nemosplat-splat`: Gaussian primitives, the pinhole camera, spherical harmonics, and a CPU tile
+//! rasterizer exact to gsplat 1.5.3 (forward and backward, framework-free over slices, parallel
+//! with rayon), with its candle autograd adapter and the INRIA PLY / antimatter15 `.splat` formats.
+//!
+//! NemoSplat renders its pristine radiance J_GS,i by rasterizing the union of the static and the
+//! frame's dynamic Gaussians (paper, Problem Formulation; the paper uses gsplat). The conventions
+//! followed here are those of `shared/fixtures/raster/README.md`.
+//!
+//! What it does not do: the water (see the `medium` crate), scene partition and fusion (`scene`),
+//! GPU execution, densification or any optimiser of its own.
+
+pub mod autograd;
+pub mod camera;
+pub mod error;
+pub mod gaussians;
+pub mod io_util;
+pub mod ply;
+pub mod project;
+pub mod raster;
+pub mod real;
+pub mod reference;
+pub mod render;
+pub mod sh;
+pub mod splat_format;
+
+pub use camera::{Camera, CameraFile};
+pub use error::{Result, SplatError};
+pub use gaussians::{num_sh_coeffs, Gaussians};
+pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
+pub use real::{Mat3, Mat4, Real};
+pub use render::{render, render_backward, Cotangents, Gradients, Render, RenderSettings};

@@ -1,0 +1,414 @@
+//! INRIA 3DGS PLY files (graphdeco-inria `GaussianModel.save_ply` layout), SH degree 0 to 4, ASCII,
+//! binary little- and big-endian (`shared/fixtures/ply/README.md`). Properties are located by name,
+//! `f_rest_*` sorted by suffix and mapped channel-major to `[N, K, 3]`:
+//! `sh[n, k, c] = f_rest_{c*(K-1) + (k-1)}`. Stored values are the raw parameters.
+
+use crate::error::{Result, SplatError};
+use crate::gaussians::{num_sh_coeffs, Gaussians, MAX_SH_DEGREE};
+use crate::io_util::write_atomic;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Body encoding of a PLY file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum PlyFormat {
+    Ascii,
+    #[default]
+    BinaryLittleEndian,
+    BinaryBigEndian,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum ScalarType {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl ScalarType {
+    fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "char" | "int8" => ScalarType::I8,
+            "uchar" | "uint8" => ScalarType::U8,
+            "short" | "int16" => ScalarType::I16,
+            "ushort" | "uint16" => ScalarType::U16,
+            "int" | "int32" => ScalarType::I32,
+            "uint" | "uint32" => ScalarType::U32,
+            "float" | "float32" => ScalarType::F32,
+            "double" | "float64" => ScalarType::F64,
+            _ => return None,
+        })
+    }
+    fn size(self) -> usize {
+        match self {
+            ScalarType::I8 | ScalarType::U8 => 1,
+            ScalarType::I16 | ScalarType::U16 => 2,
+            ScalarType::I32 | ScalarType::U32 | ScalarType::F32 => 4,
+            ScalarType::F64 => 8,
+        }
+    }
+    fn read(self, b: &[u8], big: bool) -> f64 {
+        macro_rules! rd {
+            ($t:ty, $n:expr) => {{
+                let mut a = [0u8; $n];
+                a.copy_from_slice(&b[..$n]);
+                (if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+            }};
+        }
+        match self {
+            ScalarType::I8 => b[0] as i8 as f64,
+            ScalarType::U8 => b[0] as f64,
+            ScalarType::I16 => rd!(i16, 2),
+            ScalarType::U16 => rd!(u16, 2),
+            ScalarType::I32 => rd!(i32, 4),
+            ScalarType::U32 => rd!(u32, 4),
+            ScalarType::F32 => rd!(f32, 4),
+            ScalarType::F64 => rd!(f64, 8),
+        }
+    }
+}
+
+struct Element {
+    name: String,
+    count: usize,
+    props: Vec<(String, ScalarType)>,
+    has_list: bool,
+}
+
+struct Header {
+    format: PlyFormat,
+    elements: Vec<Element>,
+    body_start: usize,
+}
+
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    let err = |m: String| SplatError::file(path, m);
+    let end = find_subslice(bytes, b"end_header")
+        .ok_or_else(|| err("not a PLY file: no `end_header` line".into()))?;
+    let mut body_start = end + "end_header".len();
+    if bytes.get(body_start) == Some(&b'\r') {
+        body_start += 1;
+    }
+    if bytes.get(body_start) != Some(&b'\n') {
+        return Err(err("`end_header` is not followed by a newline".into()));
+    }
+    body_start += 1;
+    let text = std::str::from_utf8(&bytes[..end])
+        .map_err(|_| err("PLY header is not valid ASCII".into()))?;
+    let mut lines = text.lines().map(|l| l.trim_end_matches('\r'));
+    if lines.next().map(str::trim) != Some("ply") {
+        return Err(err("not a PLY file: the first line is not `ply`".into()));
+    }
+    let mut format = None;
+    let mut elements: Vec<Element> = Vec::new();
+    for (ln, line) in lines.enumerate() {
+        let toks: Vec<&str> = line.split_whitespace().collect();
+        match toks.as_slice() {
+            [] => {}
+            ["comment", ..] | ["obj_info", ..] => {}
+            ["format", f, _v] => {
+                format = Some(match *f {
+                    "ascii" => PlyFormat::Ascii,
+                    "binary_little_endian" => PlyFormat::BinaryLittleEndian,
+                    "binary_big_endian" => PlyFormat::BinaryBigEndian,
+                    other => return Err(err(format!("unknown PLY format `{other}`"))),
+                })
+            }
+            ["element", name, count] => {
+                let count = count
+                    .parse::<usize>()
+                    .map_err(|_| err(format!("element `{name}` has a bad count `{count}`")))?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                    has_list: false,
+                });
+            }
+            ["property", "list", _, _, name] => {
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| err(format!("property `{name}` before any element")))?;
+                el.has_list = true;
+            }
+            ["property", ty, name] => {
+                let t = ScalarType::parse(ty)
+                    .ok_or_else(|| err(format!("property `{name}` has unknown type `{ty}`")))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| err(format!("property `{name}` before any element")))?;
+                el.props.push((name.to_string(), t));
+            }
+            _ => {
+                return Err(err(format!(
+                    "cannot parse header line {}: `{line}`",
+                    ln + 2
+                )))
+            }
+        }
+    }
+    let format = format.ok_or_else(|| err("PLY header has no `format` line".into()))?;
+    Ok(Header {
+        format,
+        elements,
+        body_start,
+    })
+}
+
+fn find_subslice(h: &[u8], n: &[u8]) -> Option<usize> {
+    h.windows(n.len()).position(|w| w == n)
+}
+
+/// Reads a 3DGS PLY file.
+pub fn read_ply(path: &Path) -> Result<Gaussians<f32>> {
+    let bytes = std::fs::read(path).map_err(|source| SplatError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_ply(path, &bytes)
+}
+
+/// Parses the bytes of a 3DGS PLY file; `path` is only used in error messages.
+pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
+    let err = |m: String| SplatError::file(path, m);
+    let h = parse_header(path, bytes)?;
+    let vi = h
+        .elements
+        .iter()
+        .position(|e| e.name == "vertex")
+        .ok_or_else(|| err("no `vertex` element".into()))?;
+    let vertex = &h.elements[vi];
+    if vertex.has_list {
+        return Err(err("the `vertex` element has a list property; 3DGS files have none".into()));
+    }
+    let index: HashMap<&str, usize> = vertex
+        .props
+        .iter()
+        .enumerate()
+        .map(|(i, (n, _))| (n.as_str(), i))
+        .collect();
+    let need = |name: &str| -> Result<usize> {
+        index
+            .get(name)
+            .copied()
+            .ok_or_else(|| err(format!("missing vertex property `{name}`")))
+    };
+    let pos = [need("x")?, need("y")?, need("z")?];
+    let dc = [need("f_dc_0")?, need("f_dc_1")?, need("f_dc_2")?];
+    let opac = need("opacity")?;
+    let scl = [need("scale_0")?, need("scale_1")?, need("scale_2")?];
+    let rot = [need("rot_0")?, need("rot_1")?, need("rot_2")?, need("rot_3")?];
+    let mut rest: Vec<(usize, usize)> = Vec::new();
+    for (i, (n, _)) in vertex.props.iter().enumerate() {
+        if let Some(s) = n.strip_prefix("f_rest_") {
+            let k = s
+                .parse::<usize>()
+                .map_err(|_| err(format!("property `{n}` has a non-integer suffix")))?;
+            rest.push((k, i));
+        }
+    }
+    rest.sort_unstable();
+    for (j, (k, _)) in rest.iter().enumerate() {
+        if *k != j {
+            return Err(err(format!(
+                "f_rest properties are not contiguous: expected `f_rest_{j}`, found `f_rest_{k}`"
+            )));
+        }
+    }
+    let degree = (0..=MAX_SH_DEGREE)
+        .find(|&d| 3 * (num_sh_coeffs(d) - 1) == rest.len())
+        .ok_or_else(|| {
+            err(format!(
+                "{} f_rest properties match no SH degree (0, 9, 24, 45 or 72 expected)",
+                rest.len()
+            ))
+        })?;
+    let n = vertex.count;
+    let np = vertex.props.len();
+    // Decode the vertex rows into f64 values.
+    let mut rows = vec![0f64; n * np];
+    match h.format {
+        PlyFormat::Ascii => {
+            let text = std::str::from_utf8(&bytes[h.body_start..])
+                .map_err(|_| err("ASCII body is not valid text".into()))?;
+            let mut toks = text.split_ascii_whitespace();
+            // Elements before the vertex element would have to be skipped token by token.
+            let mut skip = 0usize;
+            for e in &h.elements[..vi] {
+                if e.has_list {
+                    return Err(err(format!("element `{}` with list properties precedes `vertex`", e.name)));
+                }
+                skip += e.count * e.props.len();
+            }
+            for _ in 0..skip {
+                toks.next();
+            }
+            for r in 0..n {
+                for (c, (name, _)) in vertex.props.iter().enumerate() {
+                    let t = toks.next().ok_or_else(|| {
+                        err(format!("truncated: vertex {r} of {n} has no value for property `{name}`"))
+                    })?;
+                    rows[r * np + c] = t.parse::<f64>().map_err(|_| {
+                        err(format!("vertex {r}: property `{name}` has an unparsable value `{t}`"))
+                    })?;
+                }
+            }
+        }
+        PlyFormat::BinaryLittleEndian | PlyFormat::BinaryBigEndian => {
+            let big = h.format == PlyFormat::BinaryBigEndian;
+            let mut off = h.body_start;
+            for e in &h.elements[..vi] {
+                if e.has_list {
+                    return Err(err(format!("element `{}` with list properties precedes `vertex`", e.name)));
+                }
+                off += e.count * e.props.iter().map(|p| p.1.size()).sum::<usize>();
+            }
+            let row_bytes: usize = vertex.props.iter().map(|p| p.1.size()).sum();
+            let need_bytes = n * row_bytes;
+            let have = bytes.len().saturating_sub(off);
+            if have < need_bytes {
+                let r = have / row_bytes.max(1);
+                let mut col_off = have - r * row_bytes;
+                let mut prop = vertex.props.first().map(|p| p.0.clone()).unwrap_or_default();
+                for (name, t) in &vertex.props {
+                    if col_off < t.size() {
+                        prop = name.clone();
+                        break;
+                    }
+                    col_off -= t.size();
+                }
+                return Err(err(format!(
+                    "truncated: {n} vertices need {need_bytes} bytes after the header, the file has {have}; \
+                     vertex {r} ends inside property `{prop}`"
+                )));
+            }
+            for r in 0..n {
+                let mut o = off + r * row_bytes;
+                for (c, (_, t)) in vertex.props.iter().enumerate() {
+                    rows[r * np + c] = t.read(&bytes[o..], big);
+                    o += t.size();
+                }
+            }
+        }
+    }
+    let get = |r: usize, c: usize| -> Result<f32> {
+        let v = rows[r * np + c] as f32;
+        if !v.is_finite() {
+            return Err(err(format!(
+                "vertex {r}: property `{}` is not finite ({v})",
+                vertex.props[c].0
+            )));
+        }
+        Ok(v)
+    };
+    let k = num_sh_coeffs(degree);
+    let mut g = Gaussians {
+        means: Vec::with_capacity(3 * n),
+        quats_wxyz: Vec::with_capacity(4 * n),
+        log_scales: Vec::with_capacity(3 * n),
+        opacity_logits: Vec::with_capacity(n),
+        sh: vec![0.0; n * k * 3],
+        sh_degree: degree,
+    };
+    for r in 0..n {
+        for &c in &pos {
+            g.means.push(get(r, c)?);
+        }
+        for &c in &rot {
+            g.quats_wxyz.push(get(r, c)?);
+        }
+        for &c in &scl {
+            g.log_scales.push(get(r, c)?);
+        }
+        g.opacity_logits.push(get(r, opac)?);
+        for ch in 0..3 {
+            g.sh[r * k * 3 + ch] = get(r, dc[ch])?;
+            for kk in 1..k {
+                let (_, col) = rest[ch * (k - 1) + (kk - 1)];
+                g.sh[r * k * 3 + kk * 3 + ch] = get(r, col)?;
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// The INRIA property names in file order for an SH degree.
+pub fn property_names(degree: usize) -> Vec<String> {
+    let mut v: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    for i in 0..3 * (num_sh_coeffs(degree) - 1) {
+        v.push(format!("f_rest_{i}"));
+    }
+    v.push("opacity".into());
+    for i in 0..3 {
+        v.push(format!("scale_{i}"));
+    }
+    for i in 0..4 {
+        v.push(format!("rot_{i}"));
+    }
+    v
+}
+
+/// One INRIA row (all properties in file order) of Gaussian `i`.
+fn row(g: &Gaussians<f32>, i: usize) -> Vec<f32> {
+    let k = g.num_coeffs();
+    let mut v = Vec::with_capacity(17 + 3 * (k - 1));
+    v.extend_from_slice(&g.means[3 * i..3 * i + 3]);
+    v.extend_from_slice(&[0.0, 0.0, 0.0]);
+    for ch in 0..3 {
+        v.push(g.sh[i * k * 3 + ch]);
+    }
+    for ch in 0..3 {
+        for kk in 1..k {
+            v.push(g.sh[i * k * 3 + kk * 3 + ch]);
+        }
+    }
+    v.push(g.opacity_logits[i]);
+    v.extend_from_slice(&g.log_scales[3 * i..3 * i + 3]);
+    v.extend_from_slice(&g.quats_wxyz[4 * i..4 * i + 4]);
+    v
+}
+
+/// Encodes Gaussians as an INRIA PLY file.
+pub fn encode_ply(g: &Gaussians<f32>, format: PlyFormat) -> Result<Vec<u8>> {
+    g.validate()?;
+    let names = property_names(g.sh_degree);
+    let fmt = match format {
+        PlyFormat::Ascii => "ascii",
+        PlyFormat::BinaryLittleEndian => "binary_little_endian",
+        PlyFormat::BinaryBigEndian => "binary_big_endian",
+    };
+    let mut out = format!("ply\nformat {fmt} 1.0\nelement vertex {}\n", g.len());
+    for n in &names {
+        out.push_str(&format!("property float {n}\n"));
+    }
+    out.push_str("end_header\n");
+    let mut bytes = out.into_bytes();
+    for i in 0..g.len() {
+        let r = row(g, i);
+        match format {
+            PlyFormat::Ascii => {
+                // `{}` prints the shortest decimal that parses back to the same f32: lossless.
+                let line: Vec<String> = r.iter().map(|v| format!("{v}")).collect();
+                bytes.extend_from_slice(line.join(" ").as_bytes());
+                bytes.push(b'\n');
+            }
+            PlyFormat::BinaryLittleEndian => r.iter().for_each(|v| bytes.extend_from_slice(&v.to_le_bytes())),
+            PlyFormat::BinaryBigEndian => r.iter().for_each(|v| bytes.extend_from_slice(&v.to_be_bytes())),
+        }
+    }
+    Ok(bytes)
+}
+
+/// Writes Gaussians as an INRIA PLY file, atomically.
+pub fn write_ply(path: &Path, g: &Gaussians<f32>, format: PlyFormat) -> Result<()> {
+    let bytes = encode_ply(g, format).map_err(|e| SplatError::file(path, e.to_string()))?;
+    write_atomic(path, &bytes)
+}

@@ -1,0 +1,332 @@
+//! The public rendering API: [`render`] (forward) and [`render_backward`] (vector-Jacobian product),
+//! gsplat 1.5.3 `rasterization(..., render_mode="RGB+D")` semantics.
+
+use crate::camera::Camera;
+use crate::error::{Result, SplatError};
+use crate::gaussians::Gaussians;
+use crate::project::{
+    backward_one, project_all, viewmat_grad, xi_left_from_viewmat_grad, CamCtx, CamGrad,
+    ParamGradOut, Projected, RasterizeMode, ScreenGrad,
+};
+use crate::raster::{bin_tiles, rasterize_backward, rasterize_forward, RasterOut, TileBins};
+use crate::real::{Mat4, Real};
+use rayon::prelude::*;
+
+/// gsplat's default tile size.
+pub const DEFAULT_TILE_SIZE: usize = 16;
+
+/// Rasterization settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderSettings<T> {
+    pub mode: RasterizeMode,
+    /// RGB added with weight T_final (differentiable).
+    pub background: [T; 3],
+    /// Low-pass added to the 2D covariance diagonal (gsplat: 0.3).
+    pub eps2d: T,
+    /// Gaussians with both radii <= this are culled (gsplat: 0).
+    pub radius_clip: T,
+    /// Square tile size in pixels; it changes no pixel value, only speed.
+    pub tile_size: usize,
+}
+
+impl<T: Real> Default for RenderSettings<T> {
+    fn default() -> Self {
+        RenderSettings {
+            mode: RasterizeMode::Classic,
+            background: [T::zero(); 3],
+            eps2d: T::c(0.3),
+            radius_clip: T::zero(),
+            tile_size: DEFAULT_TILE_SIZE,
+        }
+    }
+}
+
+impl<T: Real> RenderSettings<T> {
+    fn validate(&self) -> Result<()> {
+        if self.tile_size == 0 || self.tile_size > 256 {
+            return Err(SplatError::Camera(format!(
+                "tile size {} is outside 1..=256",
+                self.tile_size
+            )));
+        }
+        if self.background.iter().any(|v| !v.is_finite()) || !self.eps2d.is_finite() {
+            return Err(SplatError::NonFinite {
+                what: "background or eps2d".into(),
+                index: 0,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Result of [`render`]: images `[H, W]` row-major plus what the backward pass needs.
+#[derive(Clone, Debug)]
+pub struct Render<T: Real> {
+    pub width: usize,
+    pub height: usize,
+    /// `[H, W, 3]`: sum_i c_i alpha_i T_i + T_final * background.
+    pub rgb: Vec<T>,
+    /// `[H, W]`: 1 - T_final.
+    pub alpha: Vec<T>,
+    /// `[H, W]`: sum_i z_i alpha_i T_i (accumulated camera z, background 0).
+    pub depth: Vec<T>,
+    /// `[H, W]`: depth / max(alpha, 1e-10).
+    pub depth_expected: Vec<T>,
+    /// `[H, W]`: number of Gaussians composited at each pixel.
+    pub n_contrib: Vec<u32>,
+    /// `[N]`: per-Gaussian projection results.
+    pub projected: Vec<Projected<T>>,
+    pub(crate) bins: TileBins<T>,
+    pub(crate) raster: RasterOut<T>,
+}
+
+impl<T: Real> Render<T> {
+    /// Number of Gaussians that passed culling.
+    pub fn num_visible(&self) -> usize {
+        self.bins.splats.len()
+    }
+    /// Number of (tile, Gaussian) intersections.
+    pub fn num_intersections(&self) -> usize {
+        self.bins.num_intersections()
+    }
+    /// `[H, W]` final transmittance.
+    pub fn transmittance(&self) -> &[T] {
+        &self.raster.t_final
+    }
+}
+
+/// Renders RGB, alpha, accumulated and expected depth of `gaussians` seen by `camera`.
+pub fn render<T: Real>(
+    gaussians: &Gaussians<T>,
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+) -> Result<Render<T>> {
+    gaussians.validate()?;
+    settings.validate()?;
+    let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
+    let projected = project_all(gaussians, &cc);
+    let (w, h) = (camera.width, camera.height);
+    let bins = bin_tiles(&projected, w, h, settings.tile_size);
+    let raster = rasterize_forward(&bins, w, h);
+    let n = w * h;
+    let mut rgb = vec![T::zero(); 3 * n];
+    let mut alpha = vec![T::zero(); n];
+    let mut depth = vec![T::zero(); n];
+    let mut depth_expected = vec![T::zero(); n];
+    let bg = settings.background;
+    rgb.par_chunks_mut(3)
+        .zip(alpha.par_iter_mut())
+        .zip(depth.par_iter_mut())
+        .zip(depth_expected.par_iter_mut())
+        .enumerate()
+        .with_min_len(4096)
+        .for_each(|(p, (((c, a), d), e))| {
+            let acc = raster.color[p];
+            let tf = raster.t_final[p];
+            for k in 0..3 {
+                c[k] = acc[k] + tf * bg[k];
+            }
+            *a = T::one() - tf;
+            *d = acc[3];
+            *e = acc[3] / (*a).max(T::c(1e-10));
+        });
+    let n_contrib = raster.n_contrib.clone();
+    Ok(Render {
+        width: w,
+        height: h,
+        rgb,
+        alpha,
+        depth,
+        depth_expected,
+        n_contrib,
+        projected,
+        bins,
+        raster,
+    })
+}
+
+/// Cotangents (d loss / d output) of the rendered images; `None` means zero.
+#[derive(Clone, Debug, Default)]
+pub struct Cotangents<'a, T> {
+    /// `[H, W, 3]`
+    pub rgb: Option<&'a [T]>,
+    /// `[H, W]`
+    pub alpha: Option<&'a [T]>,
+    /// `[H, W]` (accumulated depth)
+    pub depth: Option<&'a [T]>,
+    /// `[H, W]` (expected depth)
+    pub depth_expected: Option<&'a [T]>,
+}
+
+/// Gradients of the loss with respect to every input, plus the screen-space intermediates.
+#[derive(Clone, Debug, Default)]
+pub struct Gradients<T> {
+    /// `[N, 3]`
+    pub means: Vec<T>,
+    /// `[N, 4]`, with respect to the unnormalised quaternion.
+    pub quats_wxyz: Vec<T>,
+    /// `[N, 3]`
+    pub log_scales: Vec<T>,
+    /// `[N]`
+    pub opacity_logits: Vec<T>,
+    /// `[N, K, 3]`
+    pub sh: Vec<T>,
+    /// `[3]`
+    pub background: [T; 3],
+    /// `[4, 4]`, every entry independent, campos = inverse(V)[:3,3].
+    pub cam_from_world: Mat4<T>,
+    /// d loss / d xi for V(xi) = (I + xi^) V, xi = (t, omega): the tracking Jacobian.
+    pub xi_left: [T; 6],
+    /// `[N]` per-Gaussian screen-space gradients (zero for culled Gaussians).
+    pub screen: Vec<ScreenGrad<T>>,
+}
+
+fn check_len<T>(what: &str, v: Option<&[T]>, n: usize) -> Result<()> {
+    match v {
+        Some(v) if v.len() != n => Err(SplatError::shape(what, n, v.len())),
+        _ => Ok(()),
+    }
+}
+
+/// Folds the four image cotangents into (rgb, depth) and alpha per pixel; the expected depth
+/// `D / max(A, 1e-10)` is chained through D and A here.
+pub(crate) fn fold_cotangents<T: Real>(
+    fwd: &Render<T>,
+    cot: &Cotangents<'_, T>,
+) -> Result<(Vec<[T; 4]>, Vec<T>)> {
+    let n = fwd.width * fwd.height;
+    check_len("cotangent rgb [H,W,3]", cot.rgb, 3 * n)?;
+    check_len("cotangent alpha [H,W]", cot.alpha, n)?;
+    check_len("cotangent depth [H,W]", cot.depth, n)?;
+    check_len("cotangent depth_expected [H,W]", cot.depth_expected, n)?;
+    let mut vc = vec![[T::zero(); 4]; n];
+    let mut va = vec![T::zero(); n];
+    for p in 0..n {
+        if let Some(r) = cot.rgb {
+            vc[p][0] = r[3 * p];
+            vc[p][1] = r[3 * p + 1];
+            vc[p][2] = r[3 * p + 2];
+        }
+        if let Some(d) = cot.depth {
+            vc[p][3] = d[p];
+        }
+        if let Some(a) = cot.alpha {
+            va[p] = a[p];
+        }
+        if let Some(e) = cot.depth_expected {
+            let a = fwd.alpha[p];
+            if a >= T::c(1e-10) {
+                vc[p][3] = vc[p][3] + e[p] / a;
+                va[p] = va[p] - e[p] * fwd.depth[p] / (a * a);
+            }
+        }
+    }
+    Ok((vc, va))
+}
+
+/// Gaussians per chunk of the parameter backward; fixed so that the camera-gradient sum has the
+/// same order for any number of threads.
+const PARAM_CHUNK: usize = 512;
+
+/// Maps screen-space gradients to parameter and camera gradients (shared by the tile rasterizer and
+/// the reference implementation).
+pub(crate) fn params_backward<T: Real>(
+    gaussians: &Gaussians<T>,
+    cc: &CamCtx<T>,
+    screen: Vec<ScreenGrad<T>>,
+    background: [T; 3],
+) -> Gradients<T> {
+    let n = gaussians.len();
+    let k3 = gaussians.num_coeffs() * 3;
+    let mut g = Gradients {
+        means: vec![T::zero(); 3 * n],
+        quats_wxyz: vec![T::zero(); 4 * n],
+        log_scales: vec![T::zero(); 3 * n],
+        opacity_logits: vec![T::zero(); n],
+        sh: vec![T::zero(); k3 * n],
+        background,
+        cam_from_world: [[T::zero(); 4]; 4],
+        xi_left: [T::zero(); 6],
+        screen: Vec::new(),
+    };
+    let partials: Vec<CamGrad<T>> = g
+        .means
+        .par_chunks_mut(3 * PARAM_CHUNK)
+        .zip(g.quats_wxyz.par_chunks_mut(4 * PARAM_CHUNK))
+        .zip(g.log_scales.par_chunks_mut(3 * PARAM_CHUNK))
+        .zip(g.opacity_logits.par_chunks_mut(PARAM_CHUNK))
+        .zip(g.sh.par_chunks_mut(k3.max(1) * PARAM_CHUNK))
+        .enumerate()
+        .map(|(ci, ((((gm, gq), gs), go), gsh))| {
+            let mut acc = CamGrad::default();
+            for (j, o) in go.iter_mut().enumerate() {
+                let i = ci * PARAM_CHUNK + j;
+                let sg = &screen[i];
+                let out = ParamGradOut {
+                    means: &mut gm[3 * j..3 * j + 3],
+                    quats: &mut gq[4 * j..4 * j + 4],
+                    log_scales: &mut gs[3 * j..3 * j + 3],
+                    opacity_logit: o,
+                    sh: if k3 == 0 {
+                        &mut []
+                    } else {
+                        &mut gsh[k3 * j..k3 * j + k3]
+                    },
+                };
+                let cg = backward_one(gaussians, i, cc, sg, out);
+                acc.add(&cg);
+            }
+            acc
+        })
+        .collect();
+    let mut cam = CamGrad::default();
+    for p in &partials {
+        cam.add(p);
+    }
+    g.cam_from_world = viewmat_grad(cc, &cam);
+    g.xi_left = xi_left_from_viewmat_grad(&cc.view, &g.cam_from_world);
+    g.screen = screen;
+    g
+}
+
+/// Backward of [`render`]: gradients of `sum(rgb*cot.rgb) + sum(alpha*cot.alpha) + ...`.
+pub fn render_backward<T: Real>(
+    gaussians: &Gaussians<T>,
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+    fwd: &Render<T>,
+    cot: &Cotangents<'_, T>,
+) -> Result<Gradients<T>> {
+    gaussians.validate()?;
+    settings.validate()?;
+    if fwd.projected.len() != gaussians.len() || fwd.width != camera.width || fwd.height != camera.height {
+        return Err(SplatError::shape(
+            "forward pass",
+            format!("{} Gaussians at {}x{}", gaussians.len(), camera.width, camera.height),
+            format!("{} Gaussians at {}x{}", fwd.projected.len(), fwd.width, fwd.height),
+        ));
+    }
+    let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
+    let (vc, va) = fold_cotangents(fwd, cot)?;
+    let (w, h) = (camera.width, camera.height);
+    let splat_grads = rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
+    let mut screen = vec![ScreenGrad::default(); gaussians.len()];
+    for (vi, sg) in splat_grads.iter().enumerate() {
+        let gi = fwd.bins.gauss_of[vi] as usize;
+        screen[gi] = ScreenGrad {
+            mean2d: sg.mean2d,
+            conic: sg.conic,
+            depth: sg.z,
+            color: sg.col,
+            opacity_eff: sg.opac,
+        };
+    }
+    let mut bg = [T::zero(); 3];
+    for (p, v) in vc.iter().enumerate() {
+        let tf = fwd.raster.t_final[p];
+        for k in 0..3 {
+            bg[k] = bg[k] + tf * v[k];
+        }
+    }
+    Ok(params_backward(gaussians, &cc, screen, bg))
+}
