@@ -1,1 +1,56 @@
-fn main(){}
+//! `nemosplat`: the command-line tool, thin over the libraries.
+//! Subcommands: `render` (rasterize a scene file) and `bench` (benchmarks).
+
+mod alloc;
+mod bench;
+mod render_cmd;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[global_allocator]
+static GLOBAL: alloc::Counting = alloc::Counting;
+
+/// NemoSplat-rs: feed-forward 4D Gaussian splatting for underwater video.
+#[derive(Debug, Parser)]
+#[command(name = "nemosplat", version, about)]
+struct Cli {
+    /// Number of worker threads (default: all cores).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a 3DGS scene (.ply or .splat) from a camera to PNG, depth PNG and raw safetensors.
+    Render(render_cmd::RenderArgs),
+    /// Benchmarks that print a table of medians and peak memory.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("NEMOSPLAT_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    if let Some(t) = cli.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
+    }
+    match &cli.command {
+        Command::Render(a) => render_cmd::run(a),
+        Command::Bench(b) => bench::run(b),
+    }
+}

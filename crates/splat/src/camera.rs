@@ -52,9 +52,9 @@ impl<T: Real> Camera<T> {
         if self.fx <= T::zero() || self.fy <= T::zero() {
             return Err(SplatError::Camera("fx and fy must be positive".into()));
         }
-        if self.near < T::zero() || self.far <= self.near {
+        if self.near <= T::zero() || self.far <= self.near {
             return Err(SplatError::Camera(format!(
-                "need 0 <= near < far, got near={} far={}",
+                "need 0 < near < far, got near={} far={}",
                 self.near, self.far
             )));
         }

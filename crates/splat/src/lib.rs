@@ -21,6 +21,7 @@ pub mod real;
 pub mod reference;
 pub mod render;
 pub mod sh;
+pub mod simd;
 pub mod splat_format;
 
 pub use camera::{Camera, CameraFile};

@@ -51,6 +51,9 @@ pub struct TileBins<T> {
     pub(crate) splats: Vec<Splat2d<T>>,
     /// Gaussian index of each packed splat.
     pub(crate) gauss_of: Vec<u32>,
+    /// `splats[ids[i]]` for every intersection, in tile order: the kernels read it sequentially
+    /// instead of jumping through `splats` in depth order (which costs a cache miss per entry).
+    pub(crate) isect_splats: Vec<Splat2d<T>>,
 }
 
 impl<T> TileBins<T> {
@@ -76,12 +79,14 @@ pub(crate) fn bin_tiles<T: Real>(
         .filter(|(_, p)| p.visible())
         .map(|(i, _)| i as u32)
         .collect();
-    let wf = T::c(width as f64);
-    let hf = T::c(height as f64);
     let thr = T::c(ALPHA_THRESHOLD);
     let ts = T::c(tile_size as f64);
-    // Packed splat and its tile rectangle [tx0, tx1) x [ty0, ty1).
-    let packed: Vec<(Splat2d<T>, [usize; 4])> = gauss_of
+    let tile = |v: T, n: usize| -> u32 {
+        let v = v.max(T::zero()).min(T::c(n as f64));
+        v.to_u32().unwrap_or(0)
+    };
+    // Packed splats (in Gaussian order) and their tile rectangles [tx0, tx1) x [ty0, ty1).
+    let (splats, rects): (Vec<Splat2d<T>>, Vec<[u32; 4]>) = gauss_of
         .par_iter()
         .with_min_len(1024)
         .map(|&gi| {
@@ -98,17 +103,13 @@ pub(crate) fn bin_tiles<T: Real>(
             let x1 = clampi((mx + rx + T::c(0.5)).floor(), -1, width as i32 - 1);
             let y0 = clampi((my - ry - T::c(1.5)).ceil(), 0, height as i32 - 1);
             let y1 = clampi((my + ry + T::c(0.5)).floor(), -1, height as i32 - 1);
-            let tile = |v: T, n: usize| -> usize {
-                let v = v.max(T::zero()).min(T::c(n as f64));
-                v.to_usize().unwrap_or(0)
-            };
+            // gsplat's tile range: [floor((m - r)/ts), ceil((m + r)/ts)) clamped to the grid.
             let rect = [
                 tile(((mx - rx) / ts).floor(), tiles_x),
                 tile(((mx + rx) / ts).ceil(), tiles_x),
                 tile(((my - ry) / ts).floor(), tiles_y),
                 tile(((my + ry) / ts).ceil(), tiles_y),
             ];
-            let _ = (wf, hf);
             let s = Splat2d {
                 mx,
                 my,
@@ -126,48 +127,81 @@ pub(crate) fn bin_tiles<T: Real>(
             };
             (s, rect)
         })
+        .unzip();
+    // One global sort by (depth, index): z >= near > 0, so the f64 bit pattern orders like the
+    // value, and the index breaks exact ties as CUB's stable radix sort does. Everything below
+    // visits splats in this order, so every tile list comes out sorted.
+    let mut order: Vec<(u64, u32)> = splats
+        .iter()
+        .enumerate()
+        .map(|(vi, s)| (s.z.f64().to_bits(), vi as u32))
         .collect();
-    let mut counts = vec![0usize; n_tiles + 1];
-    for (_, r) in &packed {
-        for ty in r[2]..r[3] {
-            for tx in r[0]..r[1] {
-                counts[ty * tiles_x + tx + 1] += 1;
+    order.par_sort_unstable();
+    // Bucket by tile row (tiles of one row are contiguous in the lists), then bin rows in
+    // parallel, each writing only its own slice.
+    let mut by_row: Vec<Vec<u32>> = vec![Vec::new(); tiles_y];
+    for &(_, vi) in &order {
+        let r = rects[vi as usize];
+        if r[0] < r[1] {
+            for ty in r[2]..r[3] {
+                by_row[ty as usize].push(vi);
             }
         }
     }
-    for t in 0..n_tiles {
-        counts[t + 1] += counts[t];
-    }
-    let offsets = counts;
-    let mut cursor = offsets.clone();
-    let mut ids = vec![0u32; offsets[n_tiles]];
-    // Written in index order, so an index tie-break below reproduces a stable sort.
-    for (vi, (_, r)) in packed.iter().enumerate() {
-        for ty in r[2]..r[3] {
-            for tx in r[0]..r[1] {
-                let t = ty * tiles_x + tx;
-                ids[cursor[t]] = vi as u32;
-                cursor[t] += 1;
+    drop(order);
+    let row_counts: Vec<Vec<usize>> = by_row
+        .par_iter()
+        .map(|list| {
+            let mut c = vec![0usize; tiles_x];
+            for &vi in list {
+                let r = rects[vi as usize];
+                for tx in r[0]..r[1] {
+                    c[tx as usize] += 1;
+                }
             }
-        }
+            c
+        })
+        .collect();
+    let mut offsets = Vec::with_capacity(n_tiles + 1);
+    offsets.push(0usize);
+    for c in row_counts.iter().flatten() {
+        let last = offsets[offsets.len() - 1];
+        offsets.push(last + c);
     }
-    let splats: Vec<Splat2d<T>> = packed.into_iter().map(|(s, _)| s).collect();
+    let total = offsets[n_tiles];
+    let mut ids = vec![0u32; total];
+    let mut isect_splats = vec![Splat2d::default(); total];
     {
-        let mut segs: Vec<&mut [u32]> = Vec::with_capacity(n_tiles);
-        let mut rest: &mut [u32] = &mut ids;
-        for t in 0..n_tiles {
-            let (seg, tail) = rest.split_at_mut(offsets[t + 1] - offsets[t]);
-            segs.push(seg);
-            rest = tail;
+        let mut id_rows: Vec<&mut [u32]> = Vec::with_capacity(tiles_y);
+        let mut sp_rows: Vec<&mut [Splat2d<T>]> = Vec::with_capacity(tiles_y);
+        let (mut id_rest, mut sp_rest): (&mut [u32], &mut [Splat2d<T>]) = (&mut ids, &mut isect_splats);
+        for ty in 0..tiles_y {
+            let len = offsets[(ty + 1) * tiles_x] - offsets[ty * tiles_x];
+            let (a, b) = id_rest.split_at_mut(len);
+            id_rows.push(a);
+            id_rest = b;
+            let (a, b) = sp_rest.split_at_mut(len);
+            sp_rows.push(a);
+            sp_rest = b;
         }
-        segs.par_iter_mut().for_each(|seg| {
-            seg.sort_unstable_by(|&i, &j| {
-                let (zi, zj) = (splats[i as usize].z, splats[j as usize].z);
-                zi.partial_cmp(&zj)
-                    .unwrap_or(std::cmp::Ordering::Equal)
-                    .then(i.cmp(&j))
+        id_rows
+            .into_par_iter()
+            .zip(sp_rows.into_par_iter())
+            .enumerate()
+            .for_each(|(ty, (id_row, sp_row))| {
+                let base = offsets[ty * tiles_x];
+                let mut cursor: Vec<usize> = (0..tiles_x).map(|tx| offsets[ty * tiles_x + tx] - base).collect();
+                for &vi in &by_row[ty] {
+                    let r = rects[vi as usize];
+                    let sp = splats[vi as usize];
+                    for tx in r[0] as usize..r[1] as usize {
+                        let c = &mut cursor[tx];
+                        id_row[*c] = vi;
+                        sp_row[*c] = sp;
+                        *c += 1;
+                    }
+                }
             });
-        });
     }
     TileBins {
         tile_size,
@@ -177,20 +211,31 @@ pub(crate) fn bin_tiles<T: Real>(
         ids,
         splats,
         gauss_of,
+        isect_splats,
     }
 }
 
-/// Alpha of a splat at a pixel centre, or `None` when gsplat skips the pair.
-/// Returns (alpha, vis = exp(-sigma), dx, dy, clamped).
+/// sigma of a splat at offset (dx, dy) = mean2d - pixel centre; `cdd` = `c * dy * dy`.
+/// Every path (tile forward, backward, reference) evaluates it with this exact expression, so
+/// their discrete decisions agree bit for bit.
 #[inline(always)]
-pub(crate) fn eval_alpha<T: Real>(s: &Splat2d<T>, px: T, py: T) -> Option<(T, T, T, T, bool)> {
-    let dx = s.mx - px;
-    let dy = s.my - py;
-    let sigma = T::c(0.5) * (s.a * dx * dx + s.c * dy * dy) + s.b * dx * dy;
+pub(crate) fn sigma_of<T: Real>(s: &Splat2d<T>, dx: T, dy: T, cdd: T) -> T {
+    T::c(0.5) * (s.a * dx * dx + cdd) + s.b * dx * dy
+}
+
+/// exp(-sigma) for sigma clamped to [0, 87] (outside that range the pair is skipped anyway).
+#[inline(always)]
+pub(crate) fn vis_of<T: Real>(sigma: T) -> T {
+    (-(sigma.max(T::zero()).min(T::c(87.0)))).kexp()
+}
+
+/// gsplat's skip test and the 0.999 clamp: `None` when the pair is skipped, else
+/// (alpha, clamped).
+#[inline(always)]
+pub(crate) fn decide<T: Real>(s: &Splat2d<T>, sigma: T, vis: T) -> Option<(T, bool)> {
     if sigma < T::zero() || sigma > s.sigma_cut {
         return None;
     }
-    let vis = (-sigma).exp();
     let raw = s.opac * vis;
     let amax = T::c(ALPHA_MAX);
     let clamped = raw > amax;
@@ -198,15 +243,55 @@ pub(crate) fn eval_alpha<T: Real>(s: &Splat2d<T>, px: T, py: T) -> Option<(T, T,
     if alpha < T::c(ALPHA_THRESHOLD) {
         return None;
     }
-    Some((alpha, vis, dx, dy, clamped))
+    Some((alpha, clamped))
 }
 
-/// Forward output of one tile.
-struct TileOut<T> {
-    color: Vec<[T; 4]>,
-    t_final: Vec<T>,
-    n_contrib: Vec<u32>,
-    last: Vec<u32>,
+/// Columns `[lo, hi)` of row `py` (clipped to `[x0, x1)`) where sigma can be at most `sigma_cut`,
+/// widened by one pixel on each side so that rounding can never drop a pixel that the plain
+/// per-pixel loop would composite. `None` when the row misses the ellipse.
+#[inline(always)]
+pub(crate) fn row_span<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Option<(usize, usize)> {
+    let half = T::c(0.5);
+    let dy = s.my - (T::c(py as f64) + half);
+    // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - S) <= 0, with a > 0 (positive definite conic).
+    let qb = s.b * dy;
+    let qc = half * s.c * dy * dy - s.sigma_cut;
+    let disc = qb * qb - T::c(2.0) * s.a * qc;
+    if disc < T::zero() {
+        return None;
+    }
+    let sq = disc.sqrt();
+    let dx_lo = (-qb - sq) / s.a;
+    let dx_hi = (-qb + sq) / s.a;
+    // dx = mx - (j + 0.5)  =>  j in [mx - 0.5 - dx_hi, mx - 0.5 - dx_lo].
+    let lo_lim = s.x0.max(x0 as i32) as i64;
+    let hi_lim = s.x1.min(x1 as i32 - 1) as i64;
+    let clampf = |v: T| v.max(T::c(lo_lim as f64 - 2.0)).min(T::c(hi_lim as f64 + 2.0));
+    let lo = (clampf(s.mx - half - dx_hi).ceil_i() - 1).max(lo_lim);
+    let hi = (clampf(s.mx - half - dx_lo).floor_i() + 1).min(hi_lim);
+    if lo > hi {
+        return None;
+    }
+    Some((lo as usize, hi as usize + 1))
+}
+
+/// Lanes of a pixel block: a tile row is processed in blocks of `LANES` adjacent pixels with
+/// fixed-trip-count, branch-free loops that the compiler vectorises. Lanes outside the splat's
+/// ellipse fail the sigma test by construction; lanes outside the image are masked.
+pub(crate) const LANES: usize = 8;
+
+/// Forward state of one block of pixels.
+#[derive(Clone, Copy)]
+struct FwdBlock<T> {
+    r: [T; LANES],
+    g: [T; LANES],
+    b: [T; LANES],
+    d: [T; LANES],
+    t: [T; LANES],
+    done: [u32; LANES],
+    n_contrib: [u32; LANES],
+    last: [u32; LANES],
+    valid: [u32; LANES],
 }
 
 /// Per-pixel results of the forward pass, `[H, W]` row-major.
@@ -220,74 +305,151 @@ pub struct RasterOut<T> {
     pub(crate) last: Vec<u32>,
 }
 
+/// Pixel rectangle `[x0, x1) x [y0, y1)` of tile `t`.
 #[inline(always)]
-fn tile_rect(bins_ts: usize, tiles_x: usize, t: usize, w: usize, h: usize) -> (usize, usize, usize, usize) {
-    let tx = t % tiles_x;
-    let ty = t / tiles_x;
-    let x0 = tx * bins_ts;
-    let y0 = ty * bins_ts;
-    (x0, (x0 + bins_ts).min(w), y0, (y0 + bins_ts).min(h))
+fn tile_rect(ts: usize, tiles_x: usize, t: usize, w: usize, h: usize) -> (usize, usize, usize, usize) {
+    let x0 = (t % tiles_x) * ts;
+    let y0 = (t / tiles_x) * ts;
+    (x0, (x0 + ts).min(w), y0, (y0 + ts).min(h))
+}
+
+/// Blocks of the tile row that intersect the splat's row span, as block indices `[b0, b1)`.
+#[inline(always)]
+fn row_blocks<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Option<(usize, usize)> {
+    let (lo, hi) = row_span(s, py, x0, x1)?;
+    Some(((lo - x0) / LANES, (hi - x0).div_ceil(LANES)))
+}
+
+/// `[0, 1, ..., LANES-1]` in `T`.
+#[inline(always)]
+fn lane_offsets<T: Real>() -> [T; LANES] {
+    std::array::from_fn(|k| T::c(k as f64))
+}
+
+/// sigma and exp(-sigma) of one splat over a block whose first pixel centre is at column
+/// `base` (= column + 0.5); also returns dx.
+#[inline(always)]
+fn eval_block<T: Real>(s: &Splat2d<T>, base: T, dy: T, cdd: T, ks: &[T; LANES]) -> ([T; LANES], [T; LANES], [T; LANES]) {
+    let mut dx = [T::zero(); LANES];
+    let mut sig = [T::zero(); LANES];
+    let mut vis = [T::zero(); LANES];
+    for k in 0..LANES {
+        dx[k] = s.mx - (base + ks[k]);
+        sig[k] = sigma_of(s, dx[k], dy, cdd);
+        vis[k] = vis_of(sig[k]);
+    }
+    (dx, sig, vis)
+}
+
+/// One splat composited front to back over one block (gsplat's loop body per lane, written with
+/// selects). Returns the number of lanes that hit the transmittance stop.
+#[inline(always)]
+fn composite_block<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES], li1: u32, o: &mut FwdBlock<T>) -> u32 {
+    let amax = T::c(ALPHA_MAX);
+    let thr = T::c(ALPHA_THRESHOLD);
+    let t_stop = T::c(T_STOP);
+    let zero = T::zero();
+    let mut stops = 0u32;
+    for k in 0..LANES {
+        let sg = sig[k];
+        let raw = s.opac * vis[k];
+        let alpha = if raw > amax { amax } else { raw };
+        let ok = (o.valid[k] != 0) & (o.done[k] == 0) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
+        let t0 = o.t[k];
+        let next_t = t0 * (T::one() - alpha);
+        let stop = ok & (next_t <= t_stop);
+        let contrib = ok & !stop;
+        o.done[k] |= stop as u32;
+        stops += stop as u32;
+        let w = if contrib { alpha * t0 } else { zero };
+        o.r[k] = o.r[k] + s.col[0] * w;
+        o.g[k] = o.g[k] + s.col[1] * w;
+        o.b[k] = o.b[k] + s.col[2] * w;
+        o.d[k] = o.d[k] + s.z * w;
+        o.t[k] = if contrib { next_t } else { t0 };
+        o.n_contrib[k] += contrib as u32;
+        o.last[k] = if contrib { li1 } else { o.last[k] };
+    }
+    stops
+}
+
+/// Forward pass of one tile (inlined into each instruction-set variant, see `simd`).
+#[inline(always)]
+fn forward_tile<T: Real>(bins: &TileBins<T>, t: usize, width: usize, height: usize, bpr: usize) -> Vec<FwdBlock<T>> {
+    let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
+    let tw = x1 - x0;
+    let th = y1 - y0;
+    let mut blocks: Vec<FwdBlock<T>> = (0..th * bpr)
+        .map(|i| FwdBlock {
+            r: [T::zero(); LANES],
+            g: [T::zero(); LANES],
+            b: [T::zero(); LANES],
+            d: [T::zero(); LANES],
+            t: [T::one(); LANES],
+            done: [0; LANES],
+            n_contrib: [0; LANES],
+            last: [0; LANES],
+            valid: std::array::from_fn(|k| ((i % bpr) * LANES + k < tw) as u32),
+        })
+        .collect();
+    let n_px = tw * th;
+    let mut n_done = 0usize;
+    let ks = lane_offsets::<T>();
+    let half = T::c(0.5);
+    let seg = &bins.isect_splats[bins.offsets[t]..bins.offsets[t + 1]];
+    for (li, s) in seg.iter().enumerate() {
+        let sy0 = (s.y0 as usize).max(y0);
+        let sy1 = ((s.y1 + 1) as usize).min(y1);
+        for py in sy0..sy1 {
+            let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
+                continue;
+            };
+            let dy = s.my - (T::c(py as f64) + half);
+            let cdd = s.c * dy * dy;
+            for blk in b0..b1 {
+                let base = T::c((x0 + blk * LANES) as f64) + half;
+                let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                let o = &mut blocks[(py - y0) * bpr + blk];
+                n_done += composite_block(s, &sig, &vis, li as u32 + 1, o) as usize;
+            }
+        }
+        if n_done == n_px {
+            break;
+        }
+    }
+    blocks
+}
+
+/// [`forward_tile`] compiled for AVX2 / AVX-512 (same operations, same results; see `simd`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(unsafe_code)]
+unsafe fn forward_tile_avx2<T: Real>(bins: &TileBins<T>, t: usize, w: usize, h: usize, bpr: usize) -> Vec<FwdBlock<T>> {
+    forward_tile(bins, t, w, h, bpr)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
+#[allow(unsafe_code)]
+unsafe fn forward_tile_avx512<T: Real>(bins: &TileBins<T>, t: usize, w: usize, h: usize, bpr: usize) -> Vec<FwdBlock<T>> {
+    forward_tile(bins, t, w, h, bpr)
 }
 
 /// Composites every tile front to back.
 pub(crate) fn rasterize_forward<T: Real>(bins: &TileBins<T>, width: usize, height: usize) -> RasterOut<T> {
     let n_tiles = bins.tiles_x * bins.tiles_y;
-    let t_stop = T::c(T_STOP);
-    let tiles: Vec<TileOut<T>> = (0..n_tiles)
+    let bpr = bins.tile_size.div_ceil(LANES);
+    let tiles: Vec<Vec<FwdBlock<T>>> = (0..n_tiles)
         .into_par_iter()
-        .map(|t| {
-            let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
-            let tw = x1 - x0;
-            let n_px = tw * (y1 - y0);
-            let mut out = TileOut {
-                color: vec![[T::zero(); 4]; n_px],
-                t_final: vec![T::one(); n_px],
-                n_contrib: vec![0; n_px],
-                last: vec![0; n_px],
-            };
-            let mut done = vec![false; n_px];
-            let mut n_done = 0usize;
-            let seg = &bins.ids[bins.offsets[t]..bins.offsets[t + 1]];
-            for (li, &vid) in seg.iter().enumerate() {
-                let s = &bins.splats[vid as usize];
-                let sx0 = (s.x0 as usize).max(x0);
-                let sx1 = ((s.x1 + 1) as usize).min(x1);
-                let sy0 = (s.y0 as usize).max(y0);
-                let sy1 = ((s.y1 + 1) as usize).min(y1);
-                for py in sy0..sy1 {
-                    let pyc = T::c(py as f64 + 0.5);
-                    let row = (py - y0) * tw;
-                    for px in sx0..sx1 {
-                        let p = row + px - x0;
-                        if done[p] {
-                            continue;
-                        }
-                        let Some((alpha, _, _, _, _)) = eval_alpha(s, T::c(px as f64 + 0.5), pyc) else {
-                            continue;
-                        };
-                        let tt = out.t_final[p];
-                        let next_t = tt * (T::one() - alpha);
-                        if next_t <= t_stop {
-                            done[p] = true;
-                            n_done += 1;
-                            continue;
-                        }
-                        let w = alpha * tt;
-                        let acc = &mut out.color[p];
-                        acc[0] = acc[0] + s.col[0] * w;
-                        acc[1] = acc[1] + s.col[1] * w;
-                        acc[2] = acc[2] + s.col[2] * w;
-                        acc[3] = acc[3] + s.z * w;
-                        out.t_final[p] = next_t;
-                        out.n_contrib[p] += 1;
-                        out.last[p] = li as u32 + 1;
-                    }
-                }
-                if n_done == n_px {
-                    break;
-                }
-            }
-            out
+        .map(|t| match crate::simd::level() {
+            // SAFETY: the CPU features each variant is compiled for were detected at run time.
+            #[cfg(target_arch = "x86_64")]
+            #[allow(unsafe_code)]
+            crate::simd::Level::Avx512 => unsafe { forward_tile_avx512(bins, t, width, height, bpr) },
+            #[cfg(target_arch = "x86_64")]
+            #[allow(unsafe_code)]
+            crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(bins, t, width, height, bpr) },
+            _ => forward_tile(bins, t, width, height, bpr),
         })
         .collect();
     let n = width * height;
@@ -297,16 +459,18 @@ pub(crate) fn rasterize_forward<T: Real>(bins: &TileBins<T>, width: usize, heigh
         n_contrib: vec![0; n],
         last: vec![0; n],
     };
-    for (t, to) in tiles.into_iter().enumerate() {
+    for (t, blocks) in tiles.iter().enumerate() {
         let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
-        let tw = x1 - x0;
         for py in y0..y1 {
-            let src = (py - y0) * tw;
-            let dst = py * width + x0;
-            res.color[dst..dst + tw].copy_from_slice(&to.color[src..src + tw]);
-            res.t_final[dst..dst + tw].copy_from_slice(&to.t_final[src..src + tw]);
-            res.n_contrib[dst..dst + tw].copy_from_slice(&to.n_contrib[src..src + tw]);
-            res.last[dst..dst + tw].copy_from_slice(&to.last[src..src + tw]);
+            for px in x0..x1 {
+                let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
+                let o = &blocks[(py - y0) * bpr + blk];
+                let g = py * width + px;
+                res.color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
+                res.t_final[g] = o.t[k];
+                res.n_contrib[g] = o.n_contrib[k];
+                res.last[g] = o.last[k];
+            }
         }
     }
     res
@@ -336,6 +500,163 @@ impl<T: Real> SplatGrad<T> {
     }
 }
 
+/// Backward state of one block of pixels.
+#[derive(Clone, Copy)]
+struct BwdBlock<T> {
+    /// Transmittance, recovered back to front by division as gsplat's backward kernel does.
+    t: [T; LANES],
+    /// Colour and depth composited behind the current splat.
+    buf: [[T; LANES]; 4],
+    /// Cotangents of r, g, b, depth.
+    v: [[T; LANES]; 4],
+    /// T_final * (v_alpha - background . v_rgb).
+    bg_term: [T; LANES],
+    last: [u32; LANES],
+}
+
+/// Per-lane accumulators of one splat's screen-space gradient.
+#[derive(Clone, Copy)]
+struct LaneGrad<T> {
+    col: [[T; LANES]; 4],
+    opac: [T; LANES],
+    conic: [[T; LANES]; 3],
+    mean: [[T; LANES]; 2],
+}
+
+/// Backward pass of one tile (inlined into each instruction-set variant, see `simd`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_tile<T: Real>(
+    bins: &TileBins<T>,
+    fwd: &RasterOut<T>,
+    background: [T; 3],
+    v_color: &[[T; 4]],
+    v_alpha: &[T],
+    t: usize,
+    width: usize,
+    height: usize,
+    bpr: usize,
+) -> Vec<SplatGrad<T>> {
+    let zero = T::zero();
+    let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
+    let th = y1 - y0;
+    let seg = &bins.ids[bins.offsets[t]..bins.offsets[t + 1]];
+    let mut grads = vec![SplatGrad::default(); seg.len()];
+    let mut max_last = 0u32;
+    // Lanes outside the image keep last = 0, so no splat ever touches them.
+    let mut blocks: Vec<BwdBlock<T>> = vec![
+        BwdBlock {
+            t: [T::one(); LANES],
+            buf: [[zero; LANES]; 4],
+            v: [[zero; LANES]; 4],
+            bg_term: [zero; LANES],
+            last: [0; LANES],
+        };
+        th * bpr
+    ];
+    for py in y0..y1 {
+        for px in x0..x1 {
+            let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
+            let o = &mut blocks[(py - y0) * bpr + blk];
+            let g = py * width + px;
+            let vc = v_color[g];
+            o.t[k] = fwd.t_final[g];
+            o.last[k] = fwd.last[g];
+            max_last = max_last.max(fwd.last[g]);
+            for c in 0..4 {
+                o.v[c][k] = vc[c];
+            }
+            o.bg_term[k] = fwd.t_final[g]
+                * (v_alpha[g] - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
+        }
+    }
+    let one = T::one();
+    let half = T::c(0.5);
+    let amax = T::c(ALPHA_MAX);
+    let thr = T::c(ALPHA_THRESHOLD);
+    let ks = lane_offsets::<T>();
+    for li in (0..max_last as usize).rev() {
+        let s = &bins.isect_splats[bins.offsets[t] + li];
+        let sy0 = (s.y0 as usize).max(y0);
+        let sy1 = ((s.y1 + 1) as usize).min(y1);
+        let mut lg = LaneGrad {
+            col: [[zero; LANES]; 4],
+            opac: [zero; LANES],
+            conic: [[zero; LANES]; 3],
+            mean: [[zero; LANES]; 2],
+        };
+        let feat = [s.col[0], s.col[1], s.col[2], s.z];
+        for py in sy0..sy1 {
+            let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
+                continue;
+            };
+            let dy = s.my - (T::c(py as f64) + half);
+            let cdd = s.c * dy * dy;
+            for blk in b0..b1 {
+                let base = T::c((x0 + blk * LANES) as f64) + half;
+                let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                let o = &mut blocks[(py - y0) * bpr + blk];
+                for k in 0..LANES {
+                    let sg = sig[k];
+                    let raw = s.opac * vis[k];
+                    let clamped = raw > amax;
+                    let alpha = if clamped { amax } else { raw };
+                    let ok = ((li as u32) < o.last[k]) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
+                    // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
+                    let a = if ok { alpha } else { zero };
+                    let ra = one / (one - a);
+                    let t_i = o.t[k] * ra;
+                    o.t[k] = t_i;
+                    let fac = a * t_i;
+                    let mut v_al = o.bg_term[k] * ra;
+                    for c in 0..4 {
+                        let vc = o.v[c][k];
+                        lg.col[c][k] = lg.col[c][k] + fac * vc;
+                        v_al = v_al + (feat[c] * t_i - o.buf[c][k] * ra) * vc;
+                        o.buf[c][k] = o.buf[c][k] + feat[c] * fac;
+                    }
+                    let v_al = if ok & !clamped { v_al } else { zero };
+                    lg.opac[k] = lg.opac[k] + vis[k] * v_al;
+                    let v_sigma = -s.opac * vis[k] * v_al;
+                    let d = dx[k];
+                    lg.conic[0][k] = lg.conic[0][k] + half * d * d * v_sigma;
+                    lg.conic[1][k] = lg.conic[1][k] + d * dy * v_sigma;
+                    lg.conic[2][k] = lg.conic[2][k] + half * dy * dy * v_sigma;
+                    lg.mean[0][k] = lg.mean[0][k] + (s.a * d + s.b * dy) * v_sigma;
+                    lg.mean[1][k] = lg.mean[1][k] + (s.b * d + s.c * dy) * v_sigma;
+                }
+            }
+        }
+        let sum = |v: &[T; LANES]| v.iter().fold(zero, |a, &b| a + b);
+        grads[li] = SplatGrad {
+            mean2d: [sum(&lg.mean[0]), sum(&lg.mean[1])],
+            conic: [sum(&lg.conic[0]), sum(&lg.conic[1]), sum(&lg.conic[2])],
+            opac: sum(&lg.opac),
+            col: [sum(&lg.col[0]), sum(&lg.col[1]), sum(&lg.col[2])],
+            z: sum(&lg.col[3]),
+        };
+    }
+    grads
+}
+
+/// Arguments of [`backward_tile`].
+type BwdArgs<'a, T> = (&'a TileBins<T>, &'a RasterOut<T>, [T; 3], &'a [[T; 4]], &'a [T], usize, usize, usize, usize);
+
+/// [`backward_tile`] compiled for AVX2 / AVX-512 (same operations, same results; see `simd`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(unsafe_code)]
+unsafe fn backward_tile_avx2<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
+    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7, a.8)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
+#[allow(unsafe_code)]
+unsafe fn backward_tile_avx512<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
+    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7, a.8)
+}
+
 /// Reverse sweep over every tile. `v_color`: `[H*W]` of (d/d rgb, d/d depth); `v_alpha`: `[H*W]`.
 /// Returns per-splat gradients summed over tiles in tile order (deterministic for any thread count).
 pub(crate) fn rasterize_backward<T: Real>(
@@ -348,86 +669,21 @@ pub(crate) fn rasterize_backward<T: Real>(
     height: usize,
 ) -> Vec<SplatGrad<T>> {
     let n_tiles = bins.tiles_x * bins.tiles_y;
+    let bpr = bins.tile_size.div_ceil(LANES);
     let per_tile: Vec<Vec<SplatGrad<T>>> = (0..n_tiles)
         .into_par_iter()
         .map(|t| {
-            let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
-            let tw = x1 - x0;
-            let n_px = tw * (y1 - y0);
-            let seg = &bins.ids[bins.offsets[t]..bins.offsets[t + 1]];
-            let mut grads = vec![SplatGrad::default(); seg.len()];
-            let mut tt = vec![T::one(); n_px];
-            let mut buf = vec![[T::zero(); 4]; n_px];
-            let mut last = vec![0u32; n_px];
-            let mut bg_term = vec![T::zero(); n_px];
-            let mut max_last = 0u32;
-            for py in y0..y1 {
-                for px in x0..x1 {
-                    let p = (py - y0) * tw + px - x0;
-                    let g = py * width + px;
-                    tt[p] = fwd.t_final[g];
-                    last[p] = fwd.last[g];
-                    max_last = max_last.max(last[p]);
-                    let vc = v_color[g];
-                    // d/d alpha_i of T_final (alpha channel and background), divided by (1 - alpha_i) later.
-                    bg_term[p] = fwd.t_final[g]
-                        * (v_alpha[g]
-                            - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
-                }
+            let args = (bins, fwd, background, v_color, v_alpha, t, width, height, bpr);
+            match crate::simd::level() {
+                // SAFETY: the CPU features each variant is compiled for were detected at run time.
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code)]
+                crate::simd::Level::Avx512 => unsafe { backward_tile_avx512(args) },
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code)]
+                crate::simd::Level::Avx2 => unsafe { backward_tile_avx2(args) },
+                _ => backward_tile(bins, fwd, background, v_color, v_alpha, t, width, height, bpr),
             }
-            let one = T::one();
-            let half = T::c(0.5);
-            for li in (0..max_last as usize).rev() {
-                let s = &bins.splats[seg[li] as usize];
-                let sx0 = (s.x0 as usize).max(x0);
-                let sx1 = ((s.x1 + 1) as usize).min(x1);
-                let sy0 = (s.y0 as usize).max(y0);
-                let sy1 = ((s.y1 + 1) as usize).min(y1);
-                let mut gs = SplatGrad::default();
-                for py in sy0..sy1 {
-                    let pyc = T::c(py as f64 + 0.5);
-                    let row = (py - y0) * tw;
-                    for px in sx0..sx1 {
-                        let p = row + px - x0;
-                        if li as u32 >= last[p] {
-                            continue;
-                        }
-                        let Some((alpha, vis, dx, dy, clamped)) =
-                            eval_alpha(s, T::c(px as f64 + 0.5), pyc)
-                        else {
-                            continue;
-                        };
-                        let g = py * width + px;
-                        let vc = v_color[g];
-                        let ra = one / (one - alpha);
-                        let t_i = tt[p] * ra;
-                        tt[p] = t_i;
-                        let fac = alpha * t_i;
-                        gs.col[0] = gs.col[0] + fac * vc[0];
-                        gs.col[1] = gs.col[1] + fac * vc[1];
-                        gs.col[2] = gs.col[2] + fac * vc[2];
-                        gs.z = gs.z + fac * vc[3];
-                        let b = &mut buf[p];
-                        let feat = [s.col[0], s.col[1], s.col[2], s.z];
-                        let mut v_al = bg_term[p] * ra;
-                        for k in 0..4 {
-                            v_al = v_al + (feat[k] * t_i - b[k] * ra) * vc[k];
-                            b[k] = b[k] + feat[k] * fac;
-                        }
-                        if !clamped {
-                            gs.opac = gs.opac + vis * v_al;
-                            let v_sigma = -s.opac * vis * v_al;
-                            gs.conic[0] = gs.conic[0] + half * dx * dx * v_sigma;
-                            gs.conic[1] = gs.conic[1] + dx * dy * v_sigma;
-                            gs.conic[2] = gs.conic[2] + half * dy * dy * v_sigma;
-                            gs.mean2d[0] = gs.mean2d[0] + (s.a * dx + s.b * dy) * v_sigma;
-                            gs.mean2d[1] = gs.mean2d[1] + (s.b * dx + s.c * dy) * v_sigma;
-                        }
-                    }
-                }
-                grads[li] = gs;
-            }
-            grads
         })
         .collect();
     let mut out = vec![SplatGrad::default(); bins.splats.len()];

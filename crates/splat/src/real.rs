@@ -10,6 +10,58 @@ pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std:
     fn c(x: f64) -> Self;
     /// Widens to `f64` (exact for both implementors).
     fn f64(self) -> f64;
+    /// `exp` used by the compositing kernels. For `f32` an inlined polynomial (within 2 ulp of
+    /// the correctly rounded value, see the tests) so the hot loops need no libm call, whose
+    /// caller-saved register spills cost more than the arithmetic; for `f64` the standard `exp`.
+    fn kexp(self) -> Self;
+    /// `floor` as an integer, for values already clamped to a small range.
+    #[inline(always)]
+    fn floor_i(self) -> i64 {
+        let t = self.to_i64().unwrap_or(0);
+        if Self::c(t as f64) > self {
+            t - 1
+        } else {
+            t
+        }
+    }
+    /// `ceil` as an integer, for values already clamped to a small range.
+    #[inline(always)]
+    fn ceil_i(self) -> i64 {
+        let t = self.to_i64().unwrap_or(0);
+        if Self::c(t as f64) < self {
+            t + 1
+        } else {
+            t
+        }
+    }
+}
+
+/// exp for f32 without a libm call: x = n ln2 + r (Cody-Waite), e^r by a degree-7 Taylor
+/// polynomial on |r| <= ln2/2 (truncation error < 1e-8 relative), then scaled by 2^n.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    // Branch-free so that loops over it vectorise; exp(-87) ~ 1.6e-38 is still a normal float.
+    let x = x.clamp(-87.0, 88.0);
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let v = x * LOG2E + MAGIC;
+    let n = v - MAGIC;
+    // v's low mantissa bits hold n (v = 1.5 * 2^23 + n exactly); read them instead of a
+    // saturating float-to-int cast, which would stop the loop from vectorising.
+    let ni = v.to_bits() as i32 - 0x4B40_0000;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 / 5040.0;
+    let p = p * r + 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let p = p * r + 1.0;
+    let p = p * r + 1.0;
+    let scale = f32::from_bits(((ni + 127) as u32) << 23);
+    p * scale
 }
 
 impl Real for f32 {
@@ -21,6 +73,10 @@ impl Real for f32 {
     fn f64(self) -> f64 {
         self as f64
     }
+    #[inline(always)]
+    fn kexp(self) -> Self {
+        exp_f32(self)
+    }
 }
 
 impl Real for f64 {
@@ -31,6 +87,10 @@ impl Real for f64 {
     #[inline(always)]
     fn f64(self) -> f64 {
         self
+    }
+    #[inline(always)]
+    fn kexp(self) -> Self {
+        self.exp()
     }
 }
 
@@ -119,4 +179,33 @@ pub fn cast4<A: Real, B: Real>(m: &Mat4<A>) -> Mat4<B> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_f32_is_within_two_ulp_of_the_correctly_rounded_value() {
+        let mut worst = 0i64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let want = (x as f64).exp() as f32;
+            let got = exp_f32(x);
+            let ulps = (got.to_bits() as i64 - want.to_bits() as i64).abs();
+            worst = worst.max(ulps);
+            x += 0.000_37;
+        }
+        assert!(worst <= 2, "exp_f32 is {worst} ulp off");
+        assert_eq!(exp_f32(0.0), 1.0, "exp(0)");
+        assert!(exp_f32(-100.0) < 2e-38, "underflow clamps to exp(-87)");
+    }
+
+    #[test]
+    fn floor_and_ceil_match_std() {
+        for v in [-2.5f32, -2.0, -0.3, 0.0, 0.3, 1.0, 1.7, 640.2] {
+            assert_eq!(v.floor_i(), v.floor() as i64, "floor {v}");
+            assert_eq!(v.ceil_i(), v.ceil() as i64, "ceil {v}");
+        }
+    }
 }

@@ -6,8 +6,8 @@
 use crate::camera::Camera;
 use crate::error::Result;
 use crate::gaussians::Gaussians;
-use crate::project::{project_all, CamCtx, ScreenGrad, ALPHA_THRESHOLD};
-use crate::raster::{ALPHA_MAX, T_STOP};
+use crate::project::{project_all, CamCtx, ScreenGrad};
+use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
 use crate::real::Real;
 use crate::render::{fold_cotangents, params_backward, Cotangents, Gradients, Render, RenderSettings};
 
@@ -55,14 +55,21 @@ fn pixel_contribs<T: Real>(
         let p = &proj[gi];
         let dx = p.mean2d[0] - px;
         let dy = p.mean2d[1] - py;
-        let sigma = T::c(0.5) * (p.conic[0] * dx * dx + p.conic[2] * dy * dy) + p.conic[1] * dx * dy;
-        let vis = (-sigma).exp();
-        let raw = p.opacity_eff * vis;
-        let clamped = raw > T::c(ALPHA_MAX);
-        let alpha = if clamped { T::c(ALPHA_MAX) } else { raw };
-        if sigma < T::zero() || alpha < T::c(ALPHA_THRESHOLD) {
+        // Same expression as the tile kernels (including the exp) so decisions agree bit for bit;
+        // no sigma cut-off here, every visible Gaussian is tested at every pixel.
+        let s = Splat2d {
+            a: p.conic[0],
+            b: p.conic[1],
+            c: p.conic[2],
+            opac: p.opacity_eff,
+            sigma_cut: T::infinity(),
+            ..Default::default()
+        };
+        let sigma = sigma_of(&s, dx, dy, p.conic[2] * dy * dy);
+        let vis = vis_of(sigma);
+        let Some((alpha, clamped)) = decide(&s, sigma, vis) else {
             continue;
-        }
+        };
         let next_t = t * (T::one() - alpha);
         if next_t <= T::c(T_STOP) {
             break;

@@ -59,6 +59,15 @@ impl<T: Real> RenderSettings<T> {
     }
 }
 
+/// Wall-clock milliseconds of the phases of one [`render`] call.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RenderTimings {
+    pub project_ms: f64,
+    pub bin_ms: f64,
+    pub raster_ms: f64,
+    pub compose_ms: f64,
+}
+
 /// Result of [`render`]: images `[H, W]` row-major plus what the backward pass needs.
 #[derive(Clone, Debug)]
 pub struct Render<T: Real> {
@@ -76,6 +85,8 @@ pub struct Render<T: Real> {
     pub n_contrib: Vec<u32>,
     /// `[N]`: per-Gaussian projection results.
     pub projected: Vec<Projected<T>>,
+    /// Wall time of each phase.
+    pub timings: RenderTimings,
     pub(crate) bins: TileBins<T>,
     pub(crate) raster: RasterOut<T>,
 }
@@ -104,10 +115,14 @@ pub fn render<T: Real>(
     gaussians.validate()?;
     settings.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
+    let t0 = std::time::Instant::now();
     let projected = project_all(gaussians, &cc);
+    let t1 = std::time::Instant::now();
     let (w, h) = (camera.width, camera.height);
     let bins = bin_tiles(&projected, w, h, settings.tile_size);
+    let t2 = std::time::Instant::now();
     let raster = rasterize_forward(&bins, w, h);
+    let t3 = std::time::Instant::now();
     let n = w * h;
     let mut rgb = vec![T::zero(); 3 * n];
     let mut alpha = vec![T::zero(); n];
@@ -131,7 +146,15 @@ pub fn render<T: Real>(
             *e = acc[3] / (*a).max(T::c(1e-10));
         });
     let n_contrib = raster.n_contrib.clone();
+    let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+    let timings = RenderTimings {
+        project_ms: ms(t0, t1),
+        bin_ms: ms(t1, t2),
+        raster_ms: ms(t2, t3),
+        compose_ms: ms(t3, std::time::Instant::now()),
+    };
     Ok(Render {
+        timings,
         width: w,
         height: h,
         rgb,
@@ -330,3 +353,4 @@ pub fn render_backward<T: Real>(
     }
     Ok(params_backward(gaussians, &cc, screen, bg))
 }
+

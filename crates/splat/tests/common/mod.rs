@@ -186,3 +186,4 @@ pub fn grad_close(name: &str, case: &str, a: &[f64], r: &[f64], rel: f64, floor:
         }
     }
 }
+pub mod scenes;

@@ -1,0 +1,186 @@
+//! `nemosplat bench render`: forward and forward+backward timings of the CPU rasterizer on random
+//! scenes, with medians, throughput and peak memory, printed as a Markdown table.
+//!
+//! The scene: N Gaussians uniformly inside the view frustum at depth 2 to 10, angular size
+//! (sigma / z) log-uniform in [0.0008, 0.008] (0.4 to 4 px sigma at 640x480, twice that at 1280x720),
+//! random rotations, opacity sigmoid(U(-2, 3)), SH degree 3, camera with focal 0.8 * width.
+
+use crate::alloc;
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+/// What to benchmark.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// The CPU rasterizer.
+    Render(BenchRenderArgs),
+}
+
+/// Arguments of `nemosplat bench render`.
+#[derive(Debug, Args)]
+pub struct BenchRenderArgs {
+    /// Gaussian counts.
+    #[arg(long, value_delimiter = ',', default_value = "10000,100000,1000000")]
+    pub counts: Vec<usize>,
+    /// Resolutions WxH.
+    #[arg(long, value_delimiter = ',', default_value = "640x480,1280x720")]
+    pub sizes: Vec<String>,
+    /// Timed repetitions per measurement (after one warm-up).
+    #[arg(long, default_value_t = 7)]
+    pub repeats: usize,
+    /// Also write the table as JSON here.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+}
+
+/// Random benchmark scene (see the module doc).
+pub fn bench_scene(n: usize, seed: u64) -> Gaussians<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut g = Gaussians::empty(3);
+    g.means.reserve(3 * n);
+    g.sh.reserve(48 * n);
+    let (tx, ty) = (0.625f32, 0.47f32);
+    for _ in 0..n {
+        let z: f32 = rng.gen_range(2.0..10.0);
+        g.means.extend([rng.gen_range(-tx..tx) * z, rng.gen_range(-ty..ty) * z, z]);
+        for _ in 0..4 {
+            g.quats_wxyz.push(rng.gen_range(-1.0f32..1.0));
+        }
+        let ang = rng.gen_range(0.0008f32.ln()..0.008f32.ln()).exp();
+        for _ in 0..3 {
+            g.log_scales.push((ang * z * rng.gen_range(0.5f32..1.5)).ln());
+        }
+        g.opacity_logits.push(rng.gen_range(-2.0..3.0));
+        for k in 0..16 {
+            let s = if k == 0 { 1.0 } else { 0.15 };
+            for _ in 0..3 {
+                g.sh.push(rng.gen_range(-s..s));
+            }
+        }
+    }
+    g
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[v.len() / 2]
+}
+
+#[derive(Debug, serde::Serialize)]
+struct Row {
+    gaussians: usize,
+    width: usize,
+    height: usize,
+    visible: usize,
+    intersections: usize,
+    forward_ms: f64,
+    forward_backward_ms: f64,
+    gaussians_per_s: f64,
+    peak_forward_mib: f64,
+    peak_forward_backward_mib: f64,
+}
+
+/// Runs the benchmark and prints the table.
+pub fn run(cmd: &BenchCommand) -> Result<()> {
+    let BenchCommand::Render(a) = cmd;
+    let threads = rayon::current_num_threads();
+    let mut rows = Vec::new();
+    let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
+    for size in &a.sizes {
+        let (w, h) = size
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+            .with_context(|| format!("bad size `{size}` (expected WxH)"))?;
+        let cam = Camera::looking_forward(w, h, 0.8 * w as f32);
+        for &n in &a.counts {
+            let g = bench_scene(n, 1);
+            let s = RenderSettings::<f32>::default();
+            let cot_rgb = vec![0.3f32; 3 * w * h];
+            let cot_a = vec![-0.1f32; w * h];
+            let cot_d = vec![0.01f32; w * h];
+            let cot = Cotangents {
+                rgb: Some(&cot_rgb),
+                alpha: Some(&cot_a),
+                depth: Some(&cot_d),
+                depth_expected: None,
+            };
+            // Warm-up, then timed runs; peak heap includes the scene and the cotangent images.
+            let r = render(&g, &cam, &s)?;
+            let (visible, isect) = (r.num_visible(), r.num_intersections());
+            drop(r);
+            let mut fwd = Vec::new();
+            alloc::reset_peak();
+            for _ in 0..a.repeats {
+                let t = Instant::now();
+                let r = render(&g, &cam, &s)?;
+                fwd.push(t.elapsed().as_secs_f64() * 1e3);
+                drop(r);
+            }
+            let peak_f = alloc::peak();
+            let mut fb = Vec::new();
+            alloc::reset_peak();
+            for _ in 0..a.repeats {
+                let t = Instant::now();
+                let r = render(&g, &cam, &s)?;
+                let gr = render_backward(&g, &cam, &s, &r, &cot)?;
+                fb.push(t.elapsed().as_secs_f64() * 1e3);
+                drop((r, gr));
+            }
+            let peak_fb = alloc::peak();
+            let f = median(fwd);
+            let row = Row {
+                gaussians: n,
+                width: w,
+                height: h,
+                visible,
+                intersections: isect,
+                forward_ms: f,
+                forward_backward_ms: median(fb),
+                gaussians_per_s: n as f64 / (f / 1e3),
+                peak_forward_mib: mib(peak_f),
+                peak_forward_backward_mib: mib(peak_fb),
+            };
+            tracing::info!(?row, "measured");
+            rows.push(row);
+        }
+    }
+    println!(
+        "nemosplat bench render: {} rayon threads, {} timed runs per cell (median), SH degree 3",
+        threads, a.repeats
+    );
+    println!();
+    println!("| Gaussians | image | visible | tile isects | forward ms | fwd+bwd ms | fwd+bwd / fwd | Gaussians/s (fwd) | peak heap fwd MiB | peak heap fwd+bwd MiB |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for r in &rows {
+        println!(
+            "| {} | {}x{} | {} | {} | {:.1} | {:.1} | {:.2} | {:.2e} | {:.0} | {:.0} |",
+            r.gaussians,
+            r.width,
+            r.height,
+            r.visible,
+            r.intersections,
+            r.forward_ms,
+            r.forward_backward_ms,
+            r.forward_backward_ms / r.forward_ms,
+            r.gaussians_per_s,
+            r.peak_forward_mib,
+            r.peak_forward_backward_mib
+        );
+    }
+    if let Some(hwm) = alloc::rss_high_water() {
+        println!();
+        println!("process RSS high-water mark: {:.0} MiB", mib(hwm));
+    }
+    if let Some(p) = &a.json {
+        let s = serde_json::to_vec_pretty(&rows)?;
+        nemosplat_splat::io_util::write_atomic(p, &s)?;
+    }
+    Ok(())
+}

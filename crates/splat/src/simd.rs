@@ -1,0 +1,67 @@
+//! Runtime instruction-set selection for the tile kernels. The kernels are written once as plain
+//! Rust with fixed-width, branch-free lane loops; `raster` compiles them again with AVX2 and with
+//! AVX-512 enabled and calls the best copy the CPU supports. Every copy does the same IEEE
+//! operations in the same order (Rust never contracts `a * b + c` into an FMA), so they give
+//! bit-identical results: the choice changes speed only. `NEMOSPLAT_SIMD=portable|avx2|avx512`
+//! caps the level (for benchmarks and tests).
+
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::OnceLock;
+
+/// 0: no override; 1 + level otherwise.
+static FORCED: AtomicU8 = AtomicU8::new(0);
+
+/// Instruction-set level of the tile kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    Portable,
+    Avx2,
+    Avx512,
+}
+
+fn detect() -> Level {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let avx512 = std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx512dq")
+            && std::is_x86_feature_detected!("avx512bw");
+        if avx512 && std::is_x86_feature_detected!("avx2") {
+            return Level::Avx512;
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            return Level::Avx2;
+        }
+    }
+    Level::Portable
+}
+
+/// Caps the level for the whole process (`None` restores detection). Since every level gives the
+/// same bits this only changes speed; tests use it to prove exactly that.
+pub fn force_level(level: Option<Level>) {
+    FORCED.store(level.map_or(0, |l| l as u8 + 1), Ordering::Relaxed);
+}
+
+/// The level in use: the best the CPU supports, capped by `NEMOSPLAT_SIMD` or [`force_level`].
+#[inline]
+pub fn level() -> Level {
+    let detected = detected();
+    match FORCED.load(Ordering::Relaxed) {
+        1 => Level::Portable,
+        2 => Level::Avx2.min(detected),
+        3 => Level::Avx512.min(detected),
+        _ => detected,
+    }
+}
+
+fn detected() -> Level {
+    static LEVEL: OnceLock<Level> = OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        let cap = match std::env::var("NEMOSPLAT_SIMD").as_deref() {
+            Ok("portable") => Level::Portable,
+            Ok("avx2") => Level::Avx2,
+            _ => Level::Avx512,
+        };
+        detect().min(cap)
+    })
+}
