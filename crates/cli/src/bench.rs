@@ -85,6 +85,8 @@ struct Row {
     gaussians_per_s: f64,
     peak_forward_mib: f64,
     peak_forward_backward_mib: f64,
+    /// Medians of the forward phases: project, bin, rasterize, compose.
+    phases_ms: [f64; 4],
 }
 
 /// Runs the benchmark and prints the table.
@@ -116,13 +118,19 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             let (visible, isect) = (r.num_visible(), r.num_intersections());
             drop(r);
             let mut fwd = Vec::new();
+            let mut phases: [Vec<f64>; 4] = Default::default();
             alloc::reset_peak();
             for _ in 0..a.repeats {
                 let t = Instant::now();
                 let r = render(&g, &cam, &s)?;
                 fwd.push(t.elapsed().as_secs_f64() * 1e3);
+                let tm = r.timings;
+                for (v, x) in phases.iter_mut().zip([tm.project_ms, tm.bin_ms, tm.raster_ms, tm.compose_ms]) {
+                    v.push(x);
+                }
                 drop(r);
             }
+            let phases = phases.map(median);
             let peak_f = alloc::peak();
             let mut fb = Vec::new();
             alloc::reset_peak();
@@ -146,14 +154,17 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
                 gaussians_per_s: n as f64 / (f / 1e3),
                 peak_forward_mib: mib(peak_f),
                 peak_forward_backward_mib: mib(peak_fb),
+                phases_ms: phases,
             };
             tracing::info!(?row, "measured");
             rows.push(row);
         }
     }
     println!(
-        "nemosplat bench render: {} rayon threads, {} timed runs per cell (median), SH degree 3",
-        threads, a.repeats
+        "nemosplat bench render: {} rayon threads, kernels {:?}, {} timed runs per cell (median), SH degree 3",
+        threads,
+        nemosplat_splat::simd::level(),
+        a.repeats
     );
     println!();
     println!("| Gaussians | image | visible | tile isects | forward ms | fwd+bwd ms | fwd+bwd / fwd | Gaussians/s (fwd) | peak heap fwd MiB | peak heap fwd+bwd MiB |");
@@ -172,6 +183,18 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             r.gaussians_per_s,
             r.peak_forward_mib,
             r.peak_forward_backward_mib
+        );
+    }
+    println!();
+    println!("Forward phases (median ms): project / bin+sort / rasterize / compose");
+    println!();
+    println!("| Gaussians | image | project | bin | rasterize | compose |");
+    println!("|---:|---|---:|---:|---:|---:|");
+    for r in &rows {
+        let p = r.phases_ms;
+        println!(
+            "| {} | {}x{} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            r.gaussians, r.width, r.height, p[0], p[1], p[2], p[3]
         );
     }
     if let Some(hwm) = alloc::rss_high_water() {

@@ -37,29 +37,64 @@ pub(crate) struct Splat2d<T> {
     pub y1: i32,
 }
 
-/// Tile-binned, depth-sorted visible Gaussians.
+/// Visible Gaussians packed for the kernels and bucketed by tile row in depth order. The per-tile
+/// lists are built on the fly by the row workers (in reused scratch memory), so no array of all
+/// (tile, Gaussian) intersections is ever allocated.
 #[derive(Clone, Debug, Default)]
 pub struct TileBins<T> {
     pub(crate) tile_size: usize,
     pub(crate) tiles_x: usize,
     pub(crate) tiles_y: usize,
-    /// `[n_tiles + 1]` offsets into `ids`.
-    pub(crate) offsets: Vec<usize>,
-    /// Indices into `splats`, sorted per tile front to back.
-    pub(crate) ids: Vec<u32>,
-    /// Packed visible Gaussians.
+    /// Packed visible Gaussians (in Gaussian order).
     pub(crate) splats: Vec<Splat2d<T>>,
+    /// Tile rectangle `[tx0, tx1, ty0, ty1)` of each packed splat.
+    pub(crate) rects: Vec<[u32; 4]>,
     /// Gaussian index of each packed splat.
     pub(crate) gauss_of: Vec<u32>,
-    /// `splats[ids[i]]` for every intersection, in tile order: the kernels read it sequentially
-    /// instead of jumping through `splats` in depth order (which costs a cache miss per entry).
-    pub(crate) isect_splats: Vec<Splat2d<T>>,
+    /// For each tile row, the packed splats that touch it, front to back (ties by index).
+    pub(crate) by_row: Vec<Vec<u32>>,
+    /// Number of (tile, Gaussian) intersections.
+    pub(crate) n_isect: usize,
 }
 
 impl<T> TileBins<T> {
     /// Number of (tile, Gaussian) intersections.
     pub fn num_intersections(&self) -> usize {
-        self.ids.len()
+        self.n_isect
+    }
+}
+
+/// Per-thread scratch: the lists of one tile row, one list per tile.
+struct RowLists<T> {
+    splats: Vec<Vec<Splat2d<T>>>,
+    ids: Vec<Vec<u32>>,
+}
+
+impl<T: Copy> RowLists<T> {
+    fn new() -> Self {
+        RowLists {
+            splats: Vec::new(),
+            ids: Vec::new(),
+        }
+    }
+
+    /// Fills the lists of tile row `ty` (depth order preserved).
+    fn build(&mut self, bins: &TileBins<T>, ty: usize) {
+        let nx = bins.tiles_x;
+        self.splats.resize_with(nx, Vec::new);
+        self.ids.resize_with(nx, Vec::new);
+        for tx in 0..nx {
+            self.splats[tx].clear();
+            self.ids[tx].clear();
+        }
+        for &vi in &bins.by_row[ty] {
+            let r = bins.rects[vi as usize];
+            let sp = bins.splats[vi as usize];
+            for tx in r[0] as usize..r[1] as usize {
+                self.splats[tx].push(sp);
+                self.ids[tx].push(vi);
+            }
+        }
     }
 }
 
@@ -72,7 +107,6 @@ pub(crate) fn bin_tiles<T: Real>(
 ) -> TileBins<T> {
     let tiles_x = width.div_ceil(tile_size);
     let tiles_y = height.div_ceil(tile_size);
-    let n_tiles = tiles_x * tiles_y;
     let gauss_of: Vec<u32> = proj
         .iter()
         .enumerate()
@@ -149,69 +183,19 @@ pub(crate) fn bin_tiles<T: Real>(
         }
     }
     drop(order);
-    let row_counts: Vec<Vec<usize>> = by_row
+    let n_isect = by_row
         .par_iter()
-        .map(|list| {
-            let mut c = vec![0usize; tiles_x];
-            for &vi in list {
-                let r = rects[vi as usize];
-                for tx in r[0]..r[1] {
-                    c[tx as usize] += 1;
-                }
-            }
-            c
-        })
-        .collect();
-    let mut offsets = Vec::with_capacity(n_tiles + 1);
-    offsets.push(0usize);
-    for c in row_counts.iter().flatten() {
-        let last = offsets[offsets.len() - 1];
-        offsets.push(last + c);
-    }
-    let total = offsets[n_tiles];
-    let mut ids = vec![0u32; total];
-    let mut isect_splats = vec![Splat2d::default(); total];
-    {
-        let mut id_rows: Vec<&mut [u32]> = Vec::with_capacity(tiles_y);
-        let mut sp_rows: Vec<&mut [Splat2d<T>]> = Vec::with_capacity(tiles_y);
-        let (mut id_rest, mut sp_rest): (&mut [u32], &mut [Splat2d<T>]) = (&mut ids, &mut isect_splats);
-        for ty in 0..tiles_y {
-            let len = offsets[(ty + 1) * tiles_x] - offsets[ty * tiles_x];
-            let (a, b) = id_rest.split_at_mut(len);
-            id_rows.push(a);
-            id_rest = b;
-            let (a, b) = sp_rest.split_at_mut(len);
-            sp_rows.push(a);
-            sp_rest = b;
-        }
-        id_rows
-            .into_par_iter()
-            .zip(sp_rows.into_par_iter())
-            .enumerate()
-            .for_each(|(ty, (id_row, sp_row))| {
-                let base = offsets[ty * tiles_x];
-                let mut cursor: Vec<usize> = (0..tiles_x).map(|tx| offsets[ty * tiles_x + tx] - base).collect();
-                for &vi in &by_row[ty] {
-                    let r = rects[vi as usize];
-                    let sp = splats[vi as usize];
-                    for tx in r[0] as usize..r[1] as usize {
-                        let c = &mut cursor[tx];
-                        id_row[*c] = vi;
-                        sp_row[*c] = sp;
-                        *c += 1;
-                    }
-                }
-            });
-    }
+        .map(|list| list.iter().map(|&vi| (rects[vi as usize][1] - rects[vi as usize][0]) as usize).sum::<usize>())
+        .sum();
     TileBins {
         tile_size,
         tiles_x,
         tiles_y,
-        offsets,
-        ids,
         splats,
+        rects,
         gauss_of,
-        isect_splats,
+        by_row,
+        n_isect,
     }
 }
 
@@ -375,8 +359,11 @@ fn composite_block<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES], 
 
 /// Forward pass of one tile (inlined into each instruction-set variant, see `simd`).
 #[inline(always)]
-fn forward_tile<T: Real>(bins: &TileBins<T>, t: usize, width: usize, height: usize, bpr: usize) -> Vec<FwdBlock<T>> {
-    let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
+fn forward_tile<T: Real>(
+    seg: &[Splat2d<T>],
+    (x0, x1, y0, y1): (usize, usize, usize, usize),
+    bpr: usize,
+) -> Vec<FwdBlock<T>> {
     let tw = x1 - x0;
     let th = y1 - y0;
     let mut blocks: Vec<FwdBlock<T>> = (0..th * bpr)
@@ -396,10 +383,13 @@ fn forward_tile<T: Real>(bins: &TileBins<T>, t: usize, width: usize, height: usi
     let mut n_done = 0usize;
     let ks = lane_offsets::<T>();
     let half = T::c(0.5);
-    let seg = &bins.isect_splats[bins.offsets[t]..bins.offsets[t + 1]];
+    // Per splat: first evaluate sigma and exp(-sigma) for every block it touches (independent
+    // work that pipelines well), then composite them (a short chain per block).
+    let mut work: Vec<(usize, [T; LANES], [T; LANES])> = Vec::with_capacity(th * bpr);
     for (li, s) in seg.iter().enumerate() {
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
+        work.clear();
         for py in sy0..sy1 {
             let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
                 continue;
@@ -409,9 +399,11 @@ fn forward_tile<T: Real>(bins: &TileBins<T>, t: usize, width: usize, height: usi
             for blk in b0..b1 {
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                let o = &mut blocks[(py - y0) * bpr + blk];
-                n_done += composite_block(s, &sig, &vis, li as u32 + 1, o) as usize;
+                work.push(((py - y0) * bpr + blk, sig, vis));
             }
+        }
+        for (bi, sig, vis) in &work {
+            n_done += composite_block(s, sig, vis, li as u32 + 1, &mut blocks[*bi]) as usize;
         }
         if n_done == n_px {
             break;
@@ -424,55 +416,65 @@ fn forward_tile<T: Real>(bins: &TileBins<T>, t: usize, width: usize, height: usi
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(unsafe_code)]
-unsafe fn forward_tile_avx2<T: Real>(bins: &TileBins<T>, t: usize, w: usize, h: usize, bpr: usize) -> Vec<FwdBlock<T>> {
-    forward_tile(bins, t, w, h, bpr)
+unsafe fn forward_tile_avx2<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+    forward_tile(seg, rect, bpr)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
 #[allow(unsafe_code)]
-unsafe fn forward_tile_avx512<T: Real>(bins: &TileBins<T>, t: usize, w: usize, h: usize, bpr: usize) -> Vec<FwdBlock<T>> {
-    forward_tile(bins, t, w, h, bpr)
+unsafe fn forward_tile_avx512<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+    forward_tile(seg, rect, bpr)
 }
 
-/// Composites every tile front to back.
+/// Composites every tile front to back, in parallel over tile rows, each writing its own band
+/// of the output.
 pub(crate) fn rasterize_forward<T: Real>(bins: &TileBins<T>, width: usize, height: usize) -> RasterOut<T> {
-    let n_tiles = bins.tiles_x * bins.tiles_y;
-    let bpr = bins.tile_size.div_ceil(LANES);
-    let tiles: Vec<Vec<FwdBlock<T>>> = (0..n_tiles)
-        .into_par_iter()
-        .map(|t| match crate::simd::level() {
-            // SAFETY: the CPU features each variant is compiled for were detected at run time.
-            #[cfg(target_arch = "x86_64")]
-            #[allow(unsafe_code)]
-            crate::simd::Level::Avx512 => unsafe { forward_tile_avx512(bins, t, width, height, bpr) },
-            #[cfg(target_arch = "x86_64")]
-            #[allow(unsafe_code)]
-            crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(bins, t, width, height, bpr) },
-            _ => forward_tile(bins, t, width, height, bpr),
-        })
-        .collect();
     let n = width * height;
+    let ts = bins.tile_size;
+    let bpr = ts.div_ceil(LANES);
     let mut res = RasterOut {
         color: vec![[T::zero(); 4]; n],
         t_final: vec![T::one(); n],
         n_contrib: vec![0; n],
         last: vec![0; n],
     };
-    for (t, blocks) in tiles.iter().enumerate() {
-        let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
-        for py in y0..y1 {
-            for px in x0..x1 {
-                let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
-                let o = &blocks[(py - y0) * bpr + blk];
-                let g = py * width + px;
-                res.color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
-                res.t_final[g] = o.t[k];
-                res.n_contrib[g] = o.n_contrib[k];
-                res.last[g] = o.last[k];
+    let band = ts * width;
+    res.color
+        .par_chunks_mut(band)
+        .zip(res.t_final.par_chunks_mut(band))
+        .zip(res.n_contrib.par_chunks_mut(band))
+        .zip(res.last.par_chunks_mut(band))
+        .enumerate()
+        .for_each_init(RowLists::new, |lists, (ty, (((color, t_final), n_contrib), last))| {
+            lists.build(bins, ty);
+            for tx in 0..bins.tiles_x {
+                let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
+                let seg = &lists.splats[tx];
+                let blocks = match crate::simd::level() {
+                    // SAFETY: the CPU features each variant is compiled for were detected at run time.
+                    #[cfg(target_arch = "x86_64")]
+                    #[allow(unsafe_code)]
+                    crate::simd::Level::Avx512 => unsafe { forward_tile_avx512(seg, rect, bpr) },
+                    #[cfg(target_arch = "x86_64")]
+                    #[allow(unsafe_code)]
+                    crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(seg, rect, bpr) },
+                    _ => forward_tile(seg, rect, bpr),
+                };
+                let (x0, x1, y0, y1) = rect;
+                for py in y0..y1 {
+                    for px in x0..x1 {
+                        let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
+                        let o = &blocks[(py - y0) * bpr + blk];
+                        let g = (py - y0) * width + px;
+                        color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
+                        t_final[g] = o.t[k];
+                        n_contrib[g] = o.n_contrib[k];
+                        last[g] = o.last[k];
+                    }
+                }
             }
-        }
-    }
+        });
     res
 }
 
@@ -487,6 +489,12 @@ pub(crate) struct SplatGrad<T> {
 }
 
 impl<T: Real> SplatGrad<T> {
+    #[inline(always)]
+    fn any_nonzero(&self) -> bool {
+        let z = T::zero();
+        self.mean2d.iter().chain(&self.conic).chain(&self.col).any(|&v| v != z) || self.opac != z || self.z != z
+    }
+
     #[inline(always)]
     pub(crate) fn add(&mut self, o: &SplatGrad<T>) {
         self.mean2d[0] = self.mean2d[0] + o.mean2d[0];
@@ -527,20 +535,17 @@ struct LaneGrad<T> {
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn backward_tile<T: Real>(
-    bins: &TileBins<T>,
+    seg: &[Splat2d<T>],
     fwd: &RasterOut<T>,
     background: [T; 3],
     v_color: &[[T; 4]],
     v_alpha: &[T],
-    t: usize,
+    (x0, x1, y0, y1): (usize, usize, usize, usize),
     width: usize,
-    height: usize,
     bpr: usize,
 ) -> Vec<SplatGrad<T>> {
     let zero = T::zero();
-    let (x0, x1, y0, y1) = tile_rect(bins.tile_size, bins.tiles_x, t, width, height);
     let th = y1 - y0;
-    let seg = &bins.ids[bins.offsets[t]..bins.offsets[t + 1]];
     let mut grads = vec![SplatGrad::default(); seg.len()];
     let mut max_last = 0u32;
     // Lanes outside the image keep last = 0, so no splat ever touches them.
@@ -576,7 +581,7 @@ fn backward_tile<T: Real>(
     let thr = T::c(ALPHA_THRESHOLD);
     let ks = lane_offsets::<T>();
     for li in (0..max_last as usize).rev() {
-        let s = &bins.isect_splats[bins.offsets[t] + li];
+        let s = &seg[li];
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
         let mut lg = LaneGrad {
@@ -640,25 +645,35 @@ fn backward_tile<T: Real>(
 }
 
 /// Arguments of [`backward_tile`].
-type BwdArgs<'a, T> = (&'a TileBins<T>, &'a RasterOut<T>, [T; 3], &'a [[T; 4]], &'a [T], usize, usize, usize, usize);
+type BwdArgs<'a, T> = (
+    &'a [Splat2d<T>],
+    &'a RasterOut<T>,
+    [T; 3],
+    &'a [[T; 4]],
+    &'a [T],
+    (usize, usize, usize, usize),
+    usize,
+    usize,
+);
 
 /// [`backward_tile`] compiled for AVX2 / AVX-512 (same operations, same results; see `simd`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(unsafe_code)]
 unsafe fn backward_tile_avx2<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
-    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7, a.8)
+    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
 #[allow(unsafe_code)]
 unsafe fn backward_tile_avx512<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
-    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7, a.8)
+    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7)
 }
 
-/// Reverse sweep over every tile. `v_color`: `[H*W]` of (d/d rgb, d/d depth); `v_alpha`: `[H*W]`.
-/// Returns per-splat gradients summed over tiles in tile order (deterministic for any thread count).
+/// Reverse sweep over every tile, in parallel over tile rows. `v_color`: `[H*W]` of
+/// (d/d rgb, d/d depth); `v_alpha`: `[H*W]`. Returns per-splat gradients, summed in tile order
+/// (deterministic for any number of threads).
 pub(crate) fn rasterize_backward<T: Real>(
     bins: &TileBins<T>,
     fwd: &RasterOut<T>,
@@ -668,29 +683,35 @@ pub(crate) fn rasterize_backward<T: Real>(
     width: usize,
     height: usize,
 ) -> Vec<SplatGrad<T>> {
-    let n_tiles = bins.tiles_x * bins.tiles_y;
-    let bpr = bins.tile_size.div_ceil(LANES);
-    let per_tile: Vec<Vec<SplatGrad<T>>> = (0..n_tiles)
+    let ts = bins.tile_size;
+    let bpr = ts.div_ceil(LANES);
+    let per_row: Vec<Vec<(u32, SplatGrad<T>)>> = (0..bins.tiles_y)
         .into_par_iter()
-        .map(|t| {
-            let args = (bins, fwd, background, v_color, v_alpha, t, width, height, bpr);
-            match crate::simd::level() {
-                // SAFETY: the CPU features each variant is compiled for were detected at run time.
-                #[cfg(target_arch = "x86_64")]
-                #[allow(unsafe_code)]
-                crate::simd::Level::Avx512 => unsafe { backward_tile_avx512(args) },
-                #[cfg(target_arch = "x86_64")]
-                #[allow(unsafe_code)]
-                crate::simd::Level::Avx2 => unsafe { backward_tile_avx2(args) },
-                _ => backward_tile(bins, fwd, background, v_color, v_alpha, t, width, height, bpr),
+        .map_init(RowLists::new, |lists, ty| {
+            lists.build(bins, ty);
+            let mut out = Vec::new();
+            for tx in 0..bins.tiles_x {
+                let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
+                let args = (&lists.splats[tx][..], fwd, background, v_color, v_alpha, rect, width, bpr);
+                let grads = match crate::simd::level() {
+                    // SAFETY: the CPU features each variant is compiled for were detected at run time.
+                    #[cfg(target_arch = "x86_64")]
+                    #[allow(unsafe_code)]
+                    crate::simd::Level::Avx512 => unsafe { backward_tile_avx512(args) },
+                    #[cfg(target_arch = "x86_64")]
+                    #[allow(unsafe_code)]
+                    crate::simd::Level::Avx2 => unsafe { backward_tile_avx2(args) },
+                    _ => backward_tile(args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7),
+                };
+                out.extend(lists.ids[tx].iter().copied().zip(grads).filter(|(_, g)| g.any_nonzero()));
             }
+            out
         })
         .collect();
     let mut out = vec![SplatGrad::default(); bins.splats.len()];
-    for (t, grads) in per_tile.iter().enumerate() {
-        let seg = &bins.ids[bins.offsets[t]..bins.offsets[t + 1]];
-        for (li, g) in grads.iter().enumerate() {
-            out[seg[li] as usize].add(g);
+    for row in &per_row {
+        for (vi, g) in row {
+            out[*vi as usize].add(g);
         }
     }
     out
