@@ -1,18 +1,20 @@
-//! A counting global allocator: current and peak heap bytes, so `nemosplat bench` can report the
-//! peak memory of each measurement (heap only; RSS high-water mark is printed beside it).
+//! The global allocator: mimalloc (it keeps freed pages for reuse, where glibc returns large
+//! blocks to the kernel and every render pays page faults and TLB shootdowns again), wrapped to
+//! count current and peak heap bytes so `nemosplat bench` can report peak memory.
 #![allow(unsafe_code)]
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use mimalloc::MiMalloc as System;
+use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// System allocator wrapper that tracks live and peak bytes.
+/// mimalloc wrapper that tracks live and peak bytes.
 #[derive(Debug)]
 pub struct Counting;
 
 static CURRENT: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
 
-// SAFETY: delegates every call to `System` unchanged; the counters are plain atomics.
+// SAFETY: delegates every call to mimalloc unchanged; the counters are plain atomics.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         let p = unsafe { System.alloc(layout) };

@@ -214,12 +214,11 @@ struct Fwd<T> {
     det_orig: T,
     opacity: T,
     proj: Projected<T>,
-    color_raw: [T; 3],
     dir: [T; 3],
 }
 
 #[inline(always)]
-fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>) -> Fwd<T> {
+fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: bool) -> Fwd<T> {
     let zero = T::zero();
     let q = [
         g.quats_wxyz[4 * i],
@@ -261,7 +260,6 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>) -> Fwd<T> {
         det_orig: zero,
         opacity: sigmoid(g.opacity_logits[i]),
         proj: Projected::default(),
-        color_raw: [zero; 3],
         dir: [zero; 3],
     };
     let [x, y, z] = mean_c;
@@ -333,11 +331,12 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>) -> Fwd<T> {
     }
     // Radii are small integers here (the box intersects the image).
     f.proj.radii = [to_i32(rad_x), to_i32(rad_y)];
-    let k = g.num_coeffs();
     f.dir = [mu[0] - cc.campos[0], mu[1] - cc.campos[1], mu[2] - cc.campos[2]];
-    let (col, raw) = sh_to_color(g.sh_degree, &g.sh[i * k * 3..(i + 1) * k * 3], f.dir);
-    f.proj.color = col;
-    f.color_raw = raw;
+    if with_color {
+        let k = g.num_coeffs();
+        let (col, _) = sh_to_color(g.sh_degree, &g.sh[i * k * 3..(i + 1) * k * 3], f.dir);
+        f.proj.color = col;
+    }
     f
 }
 
@@ -380,7 +379,7 @@ pub(crate) fn project_all<T: Real>(g: &Gaussians<T>, cc: &CamCtx<T>) -> Vec<Proj
     (0..g.len())
         .into_par_iter()
         .with_min_len(1024)
-        .map(|i| forward_one(g, i, cc).proj)
+        .map(|i| forward_one(g, i, cc, true).proj)
         .collect()
 }
 
@@ -434,7 +433,7 @@ pub(crate) fn backward_one<T: Real>(
     let zero = T::zero();
     let two = T::c(2.0);
     let half = T::c(0.5);
-    let f = forward_one(g, i, cc);
+    let f = forward_one(g, i, cc, false);
     let mut cg = CamGrad::default();
     if !f.proj.visible() {
         return cg;
@@ -449,7 +448,6 @@ pub(crate) fn backward_one<T: Real>(
         g.sh_degree,
         &g.sh[i * k * 3..(i + 1) * k * 3],
         f.dir,
-        f.color_raw,
         sg.color,
         out.sh,
     );

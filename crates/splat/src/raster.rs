@@ -580,6 +580,8 @@ fn backward_tile<T: Real>(
     let amax = T::c(ALPHA_MAX);
     let thr = T::c(ALPHA_THRESHOLD);
     let ks = lane_offsets::<T>();
+    #[allow(clippy::type_complexity)]
+    let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> = Vec::with_capacity(th * bpr);
     for li in (0..max_last as usize).rev() {
         let s = &seg[li];
         let sy0 = (s.y0 as usize).max(y0);
@@ -591,6 +593,8 @@ fn backward_tile<T: Real>(
             mean: [[zero; LANES]; 2],
         };
         let feat = [s.col[0], s.col[1], s.col[2], s.z];
+        // Evaluate every block of the splat first (independent work), then sweep them.
+        work.clear();
         for py in sy0..sy1 {
             let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
                 continue;
@@ -600,7 +604,13 @@ fn backward_tile<T: Real>(
             for blk in b0..b1 {
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                let o = &mut blocks[(py - y0) * bpr + blk];
+                work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+            }
+        }
+        {
+            for (bi, dy, dx, sig, vis) in &work {
+                let dy = *dy;
+                let o = &mut blocks[*bi];
                 for k in 0..LANES {
                     let sg = sig[k];
                     let raw = s.opac * vis[k];

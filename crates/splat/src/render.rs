@@ -330,9 +330,12 @@ pub fn render_backward<T: Real>(
         ));
     }
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
+    let tb0 = std::time::Instant::now();
     let (vc, va) = fold_cotangents(fwd, cot)?;
     let (w, h) = (camera.width, camera.height);
+    let tb1 = std::time::Instant::now();
     let splat_grads = rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
+    let tb2 = std::time::Instant::now();
     let mut screen = vec![ScreenGrad::default(); gaussians.len()];
     for (vi, sg) in splat_grads.iter().enumerate() {
         let gi = fwd.bins.gauss_of[vi] as usize;
@@ -351,6 +354,11 @@ pub fn render_backward<T: Real>(
             bg[k] = bg[k] + tf * v[k];
         }
     }
-    Ok(params_backward(gaussians, &cc, screen, bg))
+    let tb3 = std::time::Instant::now();
+    let r = params_backward(gaussians, &cc, screen, bg);
+    if std::env::var_os("NEMOSPLAT_DEBUG_BWD").is_some() {
+        eprintln!("bwd: fold {:?} raster {:?} misc {:?} params {:?}", tb1 - tb0, tb2 - tb1, tb3 - tb2, tb3.elapsed());
+    }
+    Ok(r)
 }
 

@@ -180,28 +180,24 @@ fn eval_real<T: Real>(degree: usize, d: [T; 3], out: &mut [T; 25]) {
 }
 
 /// Backward of [`sh_to_color`]: given the colour gradient, accumulates `d loss / d sh` into
-/// `grad_sh` (`[K, 3]`) and returns `d loss / d dir_unnorm`.
+/// `grad_sh` (`[K, 3]`) and returns `d loss / d dir_unnorm`. The pre-clamp colour (for the
+/// clamp's mask) is recomputed from the same bases, bit-identical to the forward.
 #[inline]
 pub fn sh_to_color_backward<T: Real>(
     degree: usize,
     sh: &[T],
     dir_unnorm: [T; 3],
-    raw: [T; 3],
     grad_color: [T; 3],
     grad_sh: &mut [T],
 ) -> [T; 3] {
     let k = (degree + 1) * (degree + 1);
-    // torch.clamp_min passes the gradient where raw >= 0.
-    let mut g = [T::zero(); 3];
-    for c in 0..3 {
-        if raw[c] >= T::zero() {
-            g[c] = grad_color[c];
-        }
-    }
     if degree == 0 {
         let b0 = T::c(0.2820947917738781);
         for c in 0..3 {
-            grad_sh[c] = grad_sh[c] + b0 * g[c];
+            // torch.clamp_min passes the gradient where raw >= 0.
+            if b0 * sh[c] + T::c(0.5) >= T::zero() {
+                grad_sh[c] = grad_sh[c] + b0 * grad_color[c];
+            }
         }
         return [T::zero(); 3];
     }
@@ -220,6 +216,19 @@ pub fn sh_to_color_backward<T: Real>(
         d: [T::zero(), T::zero(), T::one()],
     };
     eval_bases(degree, dx, dy, dz, &mut b);
+    let mut raw = [T::zero(); 3];
+    for (i, bi) in b.iter().enumerate().take(k) {
+        for c in 0..3 {
+            raw[c] = raw[c] + bi.v * sh[i * 3 + c];
+        }
+    }
+    let mut g = [T::zero(); 3];
+    for c in 0..3 {
+        // torch.clamp_min passes the gradient where raw >= 0.
+        if raw[c] + T::c(0.5) >= T::zero() {
+            g[c] = grad_color[c];
+        }
+    }
     let mut g_dir = [T::zero(); 3];
     for (i, bi) in b.iter().enumerate().take(k) {
         let mut w = T::zero();
