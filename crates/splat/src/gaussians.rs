@@ -82,6 +82,11 @@ impl<T: Real> Gaussians<T> {
             ("opacity_logits", &self.opacity_logits),
             ("sh", &self.sh),
         ] {
+            // Branch-free scan (vectorises); locate the offender only when there is one.
+            let all_finite = v.chunks(4096).all(|c| c.iter().fold(true, |ok, x| ok & x.is_finite()));
+            if all_finite {
+                continue;
+            }
             if let Some(index) = v.iter().position(|x| !x.is_finite()) {
                 return Err(SplatError::NonFinite {
                     what: name.to_string(),

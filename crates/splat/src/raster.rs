@@ -297,10 +297,23 @@ fn tile_rect(ts: usize, tiles_x: usize, t: usize, w: usize, h: usize) -> (usize,
     (x0, (x0 + ts).min(w), y0, (y0 + ts).min(h))
 }
 
-/// Blocks of the tile row that intersect the splat's row span, as block indices `[b0, b1)`.
+/// Blocks of the tile row that intersect the splat's row span (ellipse), as block indices
+/// `[b0, b1)`. Used by the backward pass, whose per-lane work is heavy.
 #[inline(always)]
 fn row_blocks<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Option<(usize, usize)> {
     let (lo, hi) = row_span(s, py, x0, x1)?;
+    Some(((lo - x0) / LANES, (hi - x0).div_ceil(LANES)))
+}
+
+/// Blocks of the tile row that intersect the splat's pixel box. Used by the forward pass, where a
+/// few extra lanes cost less than the square root and divisions of the exact span.
+#[inline(always)]
+fn box_blocks<T: Real>(s: &Splat2d<T>, x0: usize, x1: usize) -> Option<(usize, usize)> {
+    let lo = s.x0.max(x0 as i32) as usize;
+    let hi = ((s.x1 + 1).max(0) as usize).min(x1);
+    if lo >= hi {
+        return None;
+    }
     Some(((lo - x0) / LANES, (hi - x0).div_ceil(LANES)))
 }
 
@@ -308,6 +321,20 @@ fn row_blocks<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Optio
 #[inline(always)]
 fn lane_offsets<T: Real>() -> [T; LANES] {
     std::array::from_fn(|k| T::c(k as f64))
+}
+
+/// Whether any lane of an evaluated block passes gsplat's skip test.
+#[inline(always)]
+fn any_pass<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES]) -> bool {
+    let amax = T::c(ALPHA_MAX);
+    let thr = T::c(ALPHA_THRESHOLD);
+    let mut any = false;
+    for k in 0..LANES {
+        let raw = s.opac * vis[k];
+        let alpha = if raw > amax { amax } else { raw };
+        any |= (sig[k] >= T::zero()) & (sig[k] <= s.sigma_cut) & (alpha >= thr);
+    }
+    any
 }
 
 /// sigma and exp(-sigma) of one splat over a block whose first pixel centre is at column
@@ -390,16 +417,18 @@ fn forward_tile<T: Real>(
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
         work.clear();
+        let Some((b0, b1)) = box_blocks(s, x0, x1) else {
+            continue;
+        };
         for py in sy0..sy1 {
-            let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
-                continue;
-            };
             let dy = s.my - (T::c(py as f64) + half);
             let cdd = s.c * dy * dy;
             for blk in b0..b1 {
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                work.push(((py - y0) * bpr + blk, sig, vis));
+                if any_pass(s, &sig, &vis) {
+                    work.push(((py - y0) * bpr + blk, sig, vis));
+                }
             }
         }
         for (bi, sig, vis) in &work {
@@ -604,13 +633,18 @@ fn backward_tile<T: Real>(
             for blk in b0..b1 {
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+                if any_pass(s, &sig, &vis) {
+                    work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+                }
             }
         }
         {
             for (bi, dy, dx, sig, vis) in &work {
                 let dy = *dy;
                 let o = &mut blocks[*bi];
+                // Written as short single-purpose lane loops so each one vectorises.
+                let mut a = [zero; LANES];
+                let mut gate = [zero; LANES];
                 for k in 0..LANES {
                     let sg = sig[k];
                     let raw = s.opac * vis[k];
@@ -618,27 +652,47 @@ fn backward_tile<T: Real>(
                     let alpha = if clamped { amax } else { raw };
                     let ok = ((li as u32) < o.last[k]) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
                     // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
-                    let a = if ok { alpha } else { zero };
-                    let ra = one / (one - a);
-                    let t_i = o.t[k] * ra;
-                    o.t[k] = t_i;
-                    let fac = a * t_i;
-                    let mut v_al = o.bg_term[k] * ra;
-                    for c in 0..4 {
-                        let vc = o.v[c][k];
-                        lg.col[c][k] = lg.col[c][k] + fac * vc;
-                        v_al = v_al + (feat[c] * t_i - o.buf[c][k] * ra) * vc;
-                        o.buf[c][k] = o.buf[c][k] + feat[c] * fac;
+                    a[k] = if ok { alpha } else { zero };
+                    gate[k] = if ok & !clamped { one } else { zero };
+                }
+                let mut ra = [zero; LANES];
+                let mut fac = [zero; LANES];
+                let mut t_i = [zero; LANES];
+                let mut v_al = [zero; LANES];
+                for k in 0..LANES {
+                    ra[k] = one / (one - a[k]);
+                    t_i[k] = o.t[k] * ra[k];
+                    o.t[k] = t_i[k];
+                    fac[k] = a[k] * t_i[k];
+                    v_al[k] = o.bg_term[k] * ra[k];
+                }
+                for c in 0..4 {
+                    let f = feat[c];
+                    let (vc, bc, gc) = (&o.v[c], &mut o.buf[c], &mut lg.col[c]);
+                    for k in 0..LANES {
+                        gc[k] = gc[k] + fac[k] * vc[k];
+                        v_al[k] = v_al[k] + (f * t_i[k] - bc[k] * ra[k]) * vc[k];
+                        bc[k] = bc[k] + f * fac[k];
                     }
-                    let v_al = if ok & !clamped { v_al } else { zero };
-                    lg.opac[k] = lg.opac[k] + vis[k] * v_al;
-                    let v_sigma = -s.opac * vis[k] * v_al;
+                }
+                let mut v_sigma = [zero; LANES];
+                for k in 0..LANES {
+                    let va = v_al[k] * gate[k];
+                    lg.opac[k] = lg.opac[k] + vis[k] * va;
+                    v_sigma[k] = -s.opac * vis[k] * va;
+                }
+                let [c0, c1, c2] = &mut lg.conic;
+                for k in 0..LANES {
                     let d = dx[k];
-                    lg.conic[0][k] = lg.conic[0][k] + half * d * d * v_sigma;
-                    lg.conic[1][k] = lg.conic[1][k] + d * dy * v_sigma;
-                    lg.conic[2][k] = lg.conic[2][k] + half * dy * dy * v_sigma;
-                    lg.mean[0][k] = lg.mean[0][k] + (s.a * d + s.b * dy) * v_sigma;
-                    lg.mean[1][k] = lg.mean[1][k] + (s.b * d + s.c * dy) * v_sigma;
+                    c0[k] = c0[k] + half * d * d * v_sigma[k];
+                    c1[k] = c1[k] + d * dy * v_sigma[k];
+                    c2[k] = c2[k] + half * dy * dy * v_sigma[k];
+                }
+                let [m0, m1] = &mut lg.mean;
+                for k in 0..LANES {
+                    let d = dx[k];
+                    m0[k] = m0[k] + (s.a * d + s.b * dy) * v_sigma[k];
+                    m1[k] = m1[k] + (s.b * d + s.c * dy) * v_sigma[k];
                 }
             }
         }

@@ -62,6 +62,7 @@ impl<T: Real> RenderSettings<T> {
 /// Wall-clock milliseconds of the phases of one [`render`] call.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct RenderTimings {
+    pub validate_ms: f64,
     pub project_ms: f64,
     pub bin_ms: f64,
     pub raster_ms: f64,
@@ -112,6 +113,7 @@ pub fn render<T: Real>(
     camera: &Camera<T>,
     settings: &RenderSettings<T>,
 ) -> Result<Render<T>> {
+    let t_start = std::time::Instant::now();
     gaussians.validate()?;
     settings.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
@@ -148,6 +150,7 @@ pub fn render<T: Real>(
     let n_contrib = raster.n_contrib.clone();
     let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
     let timings = RenderTimings {
+        validate_ms: ms(t_start, t0),
         project_ms: ms(t0, t1),
         bin_ms: ms(t1, t2),
         raster_ms: ms(t2, t3),
@@ -330,12 +333,9 @@ pub fn render_backward<T: Real>(
         ));
     }
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
-    let tb0 = std::time::Instant::now();
     let (vc, va) = fold_cotangents(fwd, cot)?;
     let (w, h) = (camera.width, camera.height);
-    let tb1 = std::time::Instant::now();
     let splat_grads = rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
-    let tb2 = std::time::Instant::now();
     let mut screen = vec![ScreenGrad::default(); gaussians.len()];
     for (vi, sg) in splat_grads.iter().enumerate() {
         let gi = fwd.bins.gauss_of[vi] as usize;
@@ -354,11 +354,6 @@ pub fn render_backward<T: Real>(
             bg[k] = bg[k] + tf * v[k];
         }
     }
-    let tb3 = std::time::Instant::now();
-    let r = params_backward(gaussians, &cc, screen, bg);
-    if std::env::var_os("NEMOSPLAT_DEBUG_BWD").is_some() {
-        eprintln!("bwd: fold {:?} raster {:?} misc {:?} params {:?}", tb1 - tb0, tb2 - tb1, tb3 - tb2, tb3.elapsed());
-    }
-    Ok(r)
+    Ok(params_backward(gaussians, &cc, screen, bg))
 }
 
