@@ -18,6 +18,63 @@ use std::time::Instant;
 pub enum BenchCommand {
     /// The CPU rasterizer.
     Render(BenchRenderArgs),
+    /// Write the benchmark scene (and a camera for it) so other tools can render the same input.
+    Scene(BenchSceneArgs),
+}
+
+/// Arguments of `nemosplat bench scene`.
+#[derive(Debug, Args)]
+pub struct BenchSceneArgs {
+    /// Number of Gaussians.
+    #[arg(long, default_value_t = 100_000)]
+    pub n: usize,
+    /// Output PLY (INRIA layout, SH degree 3).
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    /// Also write the matching `camera.json` here.
+    #[arg(long)]
+    pub camera: Option<std::path::PathBuf>,
+    /// Image size WxH of that camera.
+    #[arg(long, default_value = "640x480")]
+    pub size: String,
+    /// Random seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+fn parse_size(size: &str) -> Result<(usize, usize)> {
+    size.split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+        .filter(|&(w, h)| w > 0 && h > 0)
+        .with_context(|| format!("bad size `{size}` (expected WxH)"))
+}
+
+/// The benchmark camera: identity pose, focal 0.8 * width, centred principal point.
+pub fn bench_camera(w: usize, h: usize) -> Camera<f32> {
+    Camera::looking_forward(w, h, 0.8 * w as f32)
+}
+
+fn write_scene(a: &BenchSceneArgs) -> Result<()> {
+    let (w, h) = parse_size(&a.size)?;
+    let g = bench_scene(a.n, a.seed);
+    nemosplat_splat::ply::write_ply(&a.out, &g, nemosplat_splat::ply::PlyFormat::BinaryLittleEndian)?;
+    if let Some(p) = &a.camera {
+        let c = bench_camera(w, h);
+        let file = nemosplat_splat::CameraFile {
+            width: w,
+            height: h,
+            fx: c.fx as f64,
+            fy: c.fy as f64,
+            cx: c.cx as f64,
+            cy: c.cy as f64,
+            cam_from_world: nemosplat_splat::real::cast4(&c.cam_from_world),
+            near: c.near as f64,
+            far: c.far as f64,
+        };
+        nemosplat_splat::io_util::write_atomic(p, &serde_json::to_vec_pretty(&file)?)?;
+    }
+    println!("wrote {} Gaussians to {}", a.n, a.out.display());
+    Ok(())
 }
 
 /// Arguments of `nemosplat bench render`.
@@ -46,13 +103,15 @@ pub fn bench_scene(n: usize, seed: u64) -> Gaussians<f32> {
     let (tx, ty) = (0.625f32, 0.47f32);
     for _ in 0..n {
         let z: f32 = rng.gen_range(2.0..10.0);
-        g.means.extend([rng.gen_range(-tx..tx) * z, rng.gen_range(-ty..ty) * z, z]);
+        g.means
+            .extend([rng.gen_range(-tx..tx) * z, rng.gen_range(-ty..ty) * z, z]);
         for _ in 0..4 {
             g.quats_wxyz.push(rng.gen_range(-1.0f32..1.0));
         }
         let ang = rng.gen_range(0.0008f32.ln()..0.008f32.ln()).exp();
         for _ in 0..3 {
-            g.log_scales.push((ang * z * rng.gen_range(0.5f32..1.5)).ln());
+            g.log_scales
+                .push((ang * z * rng.gen_range(0.5f32..1.5)).ln());
         }
         g.opacity_logits.push(rng.gen_range(-2.0..3.0));
         for k in 0..16 {
@@ -91,16 +150,16 @@ struct Row {
 
 /// Runs the benchmark and prints the table.
 pub fn run(cmd: &BenchCommand) -> Result<()> {
-    let BenchCommand::Render(a) = cmd;
+    let a = match cmd {
+        BenchCommand::Render(a) => a,
+        BenchCommand::Scene(s) => return write_scene(s),
+    };
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
     let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
     for size in &a.sizes {
-        let (w, h) = size
-            .split_once('x')
-            .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
-            .with_context(|| format!("bad size `{size}` (expected WxH)"))?;
-        let cam = Camera::looking_forward(w, h, 0.8 * w as f32);
+        let (w, h) = parse_size(size)?;
+        let cam = bench_camera(w, h);
         for &n in &a.counts {
             let g = bench_scene(n, 1);
             let s = RenderSettings::<f32>::default();
@@ -125,7 +184,11 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
                 let r = render(&g, &cam, &s)?;
                 fwd.push(t.elapsed().as_secs_f64() * 1e3);
                 let tm = r.timings;
-                for (v, x) in phases.iter_mut().zip([tm.project_ms, tm.bin_ms, tm.raster_ms, tm.compose_ms]) {
+                for (v, x) in
+                    phases
+                        .iter_mut()
+                        .zip([tm.project_ms, tm.bin_ms, tm.raster_ms, tm.compose_ms])
+                {
                     v.push(x);
                 }
                 drop(r);

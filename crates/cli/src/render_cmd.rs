@@ -48,7 +48,11 @@ fn parse_mode(s: &str) -> Result<RasterizeMode, String> {
 fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
     let v: Vec<f32> = s
         .split(',')
-        .map(|t| t.trim().parse::<f32>().map_err(|_| format!("`{t}` is not a number")))
+        .map(|t| {
+            t.trim()
+                .parse::<f32>()
+                .map_err(|_| format!("`{t}` is not a number"))
+        })
         .collect::<Result<_, _>>()?;
     match v.as_slice() {
         [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([*r, *g, *b]),
@@ -58,18 +62,28 @@ fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
 
 /// Reads a scene by extension.
 pub fn read_scene(path: &Path) -> Result<Gaussians<f32>> {
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     let g = match ext.as_str() {
         "ply" => read_ply(path)?,
         "splat" => read_splat(path)?,
-        _ => bail!("{}: unknown scene format (expected .ply or .splat)", path.display()),
+        _ => bail!(
+            "{}: unknown scene format (expected .ply or .splat)",
+            path.display()
+        ),
     };
     Ok(g)
 }
 
 /// PNG bytes of an 8-bit RGB image from `[H, W, 3]` floats.
 pub fn rgb_png(rgb: &[f32], w: usize, h: usize) -> Result<Vec<u8>> {
-    let bytes: Vec<u8> = rgb.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let bytes: Vec<u8> = rgb
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
     let img = image::RgbImage::from_raw(w as u32, h as u32, bytes).context("image buffer size")?;
     let mut out = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
@@ -122,7 +136,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         ..Default::default()
     };
     let t0 = std::time::Instant::now();
-    let r = render(&g, &cam, &settings).with_context(|| format!("rendering {}", a.scene.display()))?;
+    let r =
+        render(&g, &cam, &settings).with_context(|| format!("rendering {}", a.scene.display()))?;
     tracing::info!(
         gaussians = g.len(),
         visible = r.num_visible(),
@@ -133,7 +148,12 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     );
     let png = rgb_png(&r.rgb, cam.width, cam.height)?;
     let depth = match &a.depth {
-        Some(_) => Some(depth_png(&r.depth_expected, cam.width, cam.height, a.depth_scale)?),
+        Some(_) => Some(depth_png(
+            &r.depth_expected,
+            cam.width,
+            cam.height,
+            a.depth_scale,
+        )?),
         None => None,
     };
     let raw = match &a.raw {

@@ -51,12 +51,15 @@ pub struct RenderedTensors {
     pub depth: Tensor,
 }
 
+/// The forward inputs and result, kept for the backward pass.
+type Cached = (Gaussians<f32>, Camera<f32>, Render<f32>);
+
 struct RasterOp {
     intr: Intrinsics,
     settings: RenderSettings<f32>,
     sh_degree: usize,
     n: usize,
-    cache: Mutex<Option<(Gaussians<f32>, Camera<f32>, Render<f32>)>>,
+    cache: Mutex<Option<Cached>>,
 }
 
 fn cerr(e: impl std::fmt::Display) -> candle_core::Error {
@@ -80,7 +83,11 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core:
 }
 
 impl RasterOp {
-    fn unpack(&self, packed: &[f32], extras: &[f32]) -> candle_core::Result<(Gaussians<f32>, Camera<f32>)> {
+    fn unpack(
+        &self,
+        packed: &[f32],
+        extras: &[f32],
+    ) -> candle_core::Result<(Gaussians<f32>, Camera<f32>)> {
         let k = num_sh_coeffs(self.sh_degree);
         let p = 11 + 3 * k;
         if packed.len() != self.n * p || extras.len() != 19 {
@@ -147,7 +154,10 @@ impl CustomOp2 for RasterOp {
         if let Ok(mut c) = self.cache.lock() {
             *c = Some((g, cam, r));
         }
-        Ok((CpuStorage::F32(out), Shape::from((self.intr.height, self.intr.width, 5))))
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((self.intr.height, self.intr.width, 5)),
+        ))
     }
 
     fn bwd(
@@ -223,17 +233,26 @@ pub fn rasterize(
     let n = means.dim(0)?;
     let check = |t: &Tensor, what: &str, dims: &[usize]| -> candle_core::Result<()> {
         if t.dims() != dims {
-            return Err(cerr(format!("rasterize: `{what}` must be {dims:?}, got {:?}", t.dims())));
+            return Err(cerr(format!(
+                "rasterize: `{what}` must be {dims:?}, got {:?}",
+                t.dims()
+            )));
         }
         if t.dtype() != DType::F32 {
-            return Err(cerr(format!("rasterize: `{what}` must be f32, got {:?}", t.dtype())));
+            return Err(cerr(format!(
+                "rasterize: `{what}` must be f32, got {:?}",
+                t.dtype()
+            )));
         }
         Ok(())
     };
     let k = if sh.rank() == 3 { sh.dim(1)? } else { 0 };
-    let degree = (0..=4)
-        .find(|&d| num_sh_coeffs(d) == k)
-        .ok_or_else(|| cerr(format!("rasterize: `sh` must be [N, K, 3] with K in 1,4,9,16,25, got {:?}", sh.dims())))?;
+    let degree = (0..=4).find(|&d| num_sh_coeffs(d) == k).ok_or_else(|| {
+        cerr(format!(
+            "rasterize: `sh` must be [N, K, 3] with K in 1,4,9,16,25, got {:?}",
+            sh.dims()
+        ))
+    })?;
     check(means, "means", &[n, 3])?;
     check(quats_wxyz, "quats_wxyz", &[n, 4])?;
     check(log_scales, "log_scales", &[n, 3])?;
@@ -252,7 +271,8 @@ pub fn rasterize(
         1,
     )?
     .contiguous()?;
-    let extras = Tensor::cat(&[cam_from_world.flatten_all()?, background.clone()], 0)?.contiguous()?;
+    let extras =
+        Tensor::cat(&[cam_from_world.flatten_all()?, background.clone()], 0)?.contiguous()?;
     let op = RasterOp {
         intr: intrinsics.clone(),
         settings: settings.clone(),

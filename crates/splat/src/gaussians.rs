@@ -83,7 +83,9 @@ impl<T: Real> Gaussians<T> {
             ("sh", &self.sh),
         ] {
             // Branch-free scan (vectorises); locate the offender only when there is one.
-            let all_finite = v.chunks(4096).all(|c| c.iter().fold(true, |ok, x| ok & x.is_finite()));
+            let all_finite = v
+                .chunks(4096)
+                .all(|c| c.iter().fold(true, |ok, x| ok & x.is_finite()));
             if all_finite {
                 continue;
             }

@@ -57,7 +57,11 @@ impl ScalarType {
             ($t:ty, $n:expr) => {{
                 let mut a = [0u8; $n];
                 a.copy_from_slice(&b[..$n]);
-                (if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+                (if big {
+                    <$t>::from_be_bytes(a)
+                } else {
+                    <$t>::from_le_bytes(a)
+                }) as f64
             }};
         }
         match self {
@@ -184,7 +188,9 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
         .ok_or_else(|| err("no `vertex` element".into()))?;
     let vertex = &h.elements[vi];
     if vertex.has_list {
-        return Err(err("the `vertex` element has a list property; 3DGS files have none".into()));
+        return Err(err(
+            "the `vertex` element has a list property; 3DGS files have none".into(),
+        ));
     }
     let index: HashMap<&str, usize> = vertex
         .props
@@ -202,7 +208,12 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
     let dc = [need("f_dc_0")?, need("f_dc_1")?, need("f_dc_2")?];
     let opac = need("opacity")?;
     let scl = [need("scale_0")?, need("scale_1")?, need("scale_2")?];
-    let rot = [need("rot_0")?, need("rot_1")?, need("rot_2")?, need("rot_3")?];
+    let rot = [
+        need("rot_0")?,
+        need("rot_1")?,
+        need("rot_2")?,
+        need("rot_3")?,
+    ];
     let mut rest: Vec<(usize, usize)> = Vec::new();
     for (i, (n, _)) in vertex.props.iter().enumerate() {
         if let Some(s) = n.strip_prefix("f_rest_") {
@@ -241,7 +252,10 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             let mut skip = 0usize;
             for e in &h.elements[..vi] {
                 if e.has_list {
-                    return Err(err(format!("element `{}` with list properties precedes `vertex`", e.name)));
+                    return Err(err(format!(
+                        "element `{}` with list properties precedes `vertex`",
+                        e.name
+                    )));
                 }
                 skip += e.count * e.props.len();
             }
@@ -251,10 +265,14 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             for r in 0..n {
                 for (c, (name, _)) in vertex.props.iter().enumerate() {
                     let t = toks.next().ok_or_else(|| {
-                        err(format!("truncated: vertex {r} of {n} has no value for property `{name}`"))
+                        err(format!(
+                            "truncated: vertex {r} of {n} has no value for property `{name}`"
+                        ))
                     })?;
                     rows[r * np + c] = t.parse::<f64>().map_err(|_| {
-                        err(format!("vertex {r}: property `{name}` has an unparsable value `{t}`"))
+                        err(format!(
+                            "vertex {r}: property `{name}` has an unparsable value `{t}`"
+                        ))
                     })?;
                 }
             }
@@ -264,7 +282,10 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             let mut off = h.body_start;
             for e in &h.elements[..vi] {
                 if e.has_list {
-                    return Err(err(format!("element `{}` with list properties precedes `vertex`", e.name)));
+                    return Err(err(format!(
+                        "element `{}` with list properties precedes `vertex`",
+                        e.name
+                    )));
                 }
                 off += e.count * e.props.iter().map(|p| p.1.size()).sum::<usize>();
             }
@@ -274,7 +295,11 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             if have < need_bytes {
                 let r = have / row_bytes.max(1);
                 let mut col_off = have - r * row_bytes;
-                let mut prop = vertex.props.first().map(|p| p.0.clone()).unwrap_or_default();
+                let mut prop = vertex
+                    .props
+                    .first()
+                    .map(|p| p.0.clone())
+                    .unwrap_or_default();
                 for (name, t) in &vertex.props {
                     if col_off < t.size() {
                         prop = name.clone();
@@ -339,10 +364,12 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
 
 /// The INRIA property names in file order for an SH degree.
 pub fn property_names(degree: usize) -> Vec<String> {
-    let mut v: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let mut v: Vec<String> = [
+        "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     for i in 0..3 * (num_sh_coeffs(degree) - 1) {
         v.push(format!("f_rest_{i}"));
     }
@@ -400,8 +427,12 @@ pub fn encode_ply(g: &Gaussians<f32>, format: PlyFormat) -> Result<Vec<u8>> {
                 bytes.extend_from_slice(line.join(" ").as_bytes());
                 bytes.push(b'\n');
             }
-            PlyFormat::BinaryLittleEndian => r.iter().for_each(|v| bytes.extend_from_slice(&v.to_le_bytes())),
-            PlyFormat::BinaryBigEndian => r.iter().for_each(|v| bytes.extend_from_slice(&v.to_be_bytes())),
+            PlyFormat::BinaryLittleEndian => r
+                .iter()
+                .for_each(|v| bytes.extend_from_slice(&v.to_le_bytes())),
+            PlyFormat::BinaryBigEndian => r
+                .iter()
+                .for_each(|v| bytes.extend_from_slice(&v.to_be_bytes())),
         }
     }
     Ok(bytes)

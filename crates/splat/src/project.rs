@@ -127,7 +127,8 @@ impl<T: Real> CamCtx<T> {
     ) -> Result<Self> {
         cam.validate()?;
         let v = cam.cam_from_world;
-        let inv = invert4(&v).ok_or_else(|| SplatError::Camera("cam_from_world is singular".into()))?;
+        let inv =
+            invert4(&v).ok_or_else(|| SplatError::Camera("cam_from_world is singular".into()))?;
         let rot = [
             [v[0][0], v[0][1], v[0][2]],
             [v[1][0], v[1][1], v[1][2]],
@@ -242,7 +243,11 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
     let cov3 = matmul3(&m, &transpose3(&m));
     let mu = [g.means[3 * i], g.means[3 * i + 1], g.means[3 * i + 2]];
     let rv = matvec3(&cc.rot, &mu);
-    let mean_c = [rv[0] + cc.trans[0], rv[1] + cc.trans[1], rv[2] + cc.trans[2]];
+    let mean_c = [
+        rv[0] + cc.trans[0],
+        rv[1] + cc.trans[1],
+        rv[2] + cc.trans[2],
+    ];
     let mut f = Fwd {
         qn,
         qnorm,
@@ -321,17 +326,18 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
     let mx = (cc.fx * x + cc.cx * z) / z;
     let my = (cc.fy * y + cc.cy * z) / z;
     f.proj.mean2d = [mx, my];
-    if mx + rad_x <= zero
-        || mx - rad_x >= cc.width
-        || my + rad_y <= zero
-        || my - rad_y >= cc.height
+    if mx + rad_x <= zero || mx - rad_x >= cc.width || my + rad_y <= zero || my - rad_y >= cc.height
     {
         f.proj.cull = CullReason::OffScreen;
         return f;
     }
     // Radii are small integers here (the box intersects the image).
     f.proj.radii = [to_i32(rad_x), to_i32(rad_y)];
-    f.dir = [mu[0] - cc.campos[0], mu[1] - cc.campos[1], mu[2] - cc.campos[2]];
+    f.dir = [
+        mu[0] - cc.campos[0],
+        mu[1] - cc.campos[1],
+        mu[2] - cc.campos[2],
+    ];
     if with_color {
         let k = g.num_coeffs();
         let (col, _) = sh_to_color(g.sh_degree, &g.sh[i * k * 3..(i + 1) * k * 3], f.dir);
@@ -481,7 +487,10 @@ pub(crate) fn backward_one<T: Real>(
     }
     // Conic = inverse of the blurred covariance: dL/dX = -Y G_Y Y.
     let [ya, yb, yc] = f.proj.conic;
-    let gy = [[sg.conic[0], half * sg.conic[1]], [half * sg.conic[1], sg.conic[2]]];
+    let gy = [
+        [sg.conic[0], half * sg.conic[1]],
+        [half * sg.conic[1], sg.conic[2]],
+    ];
     let ym = [[ya, yb], [yb, yc]];
     let t = mat22_mul(&mat22_mul(&ym, &gy), &ym);
     g_a0 = g_a0 - t[0][0];
@@ -665,5 +674,10 @@ pub fn xi_left_from_viewmat_grad<T: Real>(view: &Mat4<T>, g: &Mat4<T>) -> [T; 6]
 
 /// Unit direction helper re-exported for callers that need the SH view direction.
 pub fn view_dir<T: Real>(mean: [T; 3], campos: [T; 3]) -> [T; 3] {
-    normalize3([mean[0] - campos[0], mean[1] - campos[1], mean[2] - campos[2]]).0
+    normalize3([
+        mean[0] - campos[0],
+        mean[1] - campos[1],
+        mean[2] - campos[2],
+    ])
+    .0
 }

@@ -185,7 +185,11 @@ pub(crate) fn bin_tiles<T: Real>(
     drop(order);
     let n_isect = by_row
         .par_iter()
-        .map(|list| list.iter().map(|&vi| (rects[vi as usize][1] - rects[vi as usize][0]) as usize).sum::<usize>())
+        .map(|list| {
+            list.iter()
+                .map(|&vi| (rects[vi as usize][1] - rects[vi as usize][0]) as usize)
+                .sum::<usize>()
+        })
         .sum();
     TileBins {
         tile_size,
@@ -234,7 +238,12 @@ pub(crate) fn decide<T: Real>(s: &Splat2d<T>, sigma: T, vis: T) -> Option<(T, bo
 /// widened by one pixel on each side so that rounding can never drop a pixel that the plain
 /// per-pixel loop would composite. `None` when the row misses the ellipse.
 #[inline(always)]
-pub(crate) fn row_span<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Option<(usize, usize)> {
+pub(crate) fn row_span<T: Real>(
+    s: &Splat2d<T>,
+    py: usize,
+    x0: usize,
+    x1: usize,
+) -> Option<(usize, usize)> {
     let half = T::c(0.5);
     let dy = s.my - (T::c(py as f64) + half);
     // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - S) <= 0, with a > 0 (positive definite conic).
@@ -250,7 +259,10 @@ pub(crate) fn row_span<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize)
     // dx = mx - (j + 0.5)  =>  j in [mx - 0.5 - dx_hi, mx - 0.5 - dx_lo].
     let lo_lim = s.x0.max(x0 as i32) as i64;
     let hi_lim = s.x1.min(x1 as i32 - 1) as i64;
-    let clampf = |v: T| v.max(T::c(lo_lim as f64 - 2.0)).min(T::c(hi_lim as f64 + 2.0));
+    let clampf = |v: T| {
+        v.max(T::c(lo_lim as f64 - 2.0))
+            .min(T::c(hi_lim as f64 + 2.0))
+    };
     let lo = (clampf(s.mx - half - dx_hi).ceil_i() - 1).max(lo_lim);
     let hi = (clampf(s.mx - half - dx_lo).floor_i() + 1).min(hi_lim);
     if lo > hi {
@@ -291,7 +303,13 @@ pub struct RasterOut<T> {
 
 /// Pixel rectangle `[x0, x1) x [y0, y1)` of tile `t`.
 #[inline(always)]
-fn tile_rect(ts: usize, tiles_x: usize, t: usize, w: usize, h: usize) -> (usize, usize, usize, usize) {
+fn tile_rect(
+    ts: usize,
+    tiles_x: usize,
+    t: usize,
+    w: usize,
+    h: usize,
+) -> (usize, usize, usize, usize) {
     let x0 = (t % tiles_x) * ts;
     let y0 = (t / tiles_x) * ts;
     (x0, (x0 + ts).min(w), y0, (y0 + ts).min(h))
@@ -340,7 +358,13 @@ fn any_pass<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES]) -> bool
 /// sigma and exp(-sigma) of one splat over a block whose first pixel centre is at column
 /// `base` (= column + 0.5); also returns dx.
 #[inline(always)]
-fn eval_block<T: Real>(s: &Splat2d<T>, base: T, dy: T, cdd: T, ks: &[T; LANES]) -> ([T; LANES], [T; LANES], [T; LANES]) {
+fn eval_block<T: Real>(
+    s: &Splat2d<T>,
+    base: T,
+    dy: T,
+    cdd: T,
+    ks: &[T; LANES],
+) -> ([T; LANES], [T; LANES], [T; LANES]) {
     let mut dx = [T::zero(); LANES];
     let mut sig = [T::zero(); LANES];
     let mut vis = [T::zero(); LANES];
@@ -355,7 +379,13 @@ fn eval_block<T: Real>(s: &Splat2d<T>, base: T, dy: T, cdd: T, ks: &[T; LANES]) 
 /// One splat composited front to back over one block (gsplat's loop body per lane, written with
 /// selects). Returns the number of lanes that hit the transmittance stop.
 #[inline(always)]
-fn composite_block<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES], li1: u32, o: &mut FwdBlock<T>) -> u32 {
+fn composite_block<T: Real>(
+    s: &Splat2d<T>,
+    sig: &[T; LANES],
+    vis: &[T; LANES],
+    li1: u32,
+    o: &mut FwdBlock<T>,
+) -> u32 {
     let amax = T::c(ALPHA_MAX);
     let thr = T::c(ALPHA_THRESHOLD);
     let t_stop = T::c(T_STOP);
@@ -365,7 +395,11 @@ fn composite_block<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES], 
         let sg = sig[k];
         let raw = s.opac * vis[k];
         let alpha = if raw > amax { amax } else { raw };
-        let ok = (o.valid[k] != 0) & (o.done[k] == 0) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
+        let ok = (o.valid[k] != 0)
+            & (o.done[k] == 0)
+            & (sg >= zero)
+            & (sg <= s.sigma_cut)
+            & (alpha >= thr);
         let t0 = o.t[k];
         let next_t = t0 * (T::one() - alpha);
         let stop = ok & (next_t <= t_stop);
@@ -445,20 +479,32 @@ fn forward_tile<T: Real>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(unsafe_code)]
-unsafe fn forward_tile_avx2<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+unsafe fn forward_tile_avx2<T: Real>(
+    seg: &[Splat2d<T>],
+    rect: (usize, usize, usize, usize),
+    bpr: usize,
+) -> Vec<FwdBlock<T>> {
     forward_tile(seg, rect, bpr)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
 #[allow(unsafe_code)]
-unsafe fn forward_tile_avx512<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+unsafe fn forward_tile_avx512<T: Real>(
+    seg: &[Splat2d<T>],
+    rect: (usize, usize, usize, usize),
+    bpr: usize,
+) -> Vec<FwdBlock<T>> {
     forward_tile(seg, rect, bpr)
 }
 
 /// Composites every tile front to back, in parallel over tile rows, each writing its own band
 /// of the output.
-pub(crate) fn rasterize_forward<T: Real>(bins: &TileBins<T>, width: usize, height: usize) -> RasterOut<T> {
+pub(crate) fn rasterize_forward<T: Real>(
+    bins: &TileBins<T>,
+    width: usize,
+    height: usize,
+) -> RasterOut<T> {
     let n = width * height;
     let ts = bins.tile_size;
     let bpr = ts.div_ceil(LANES);
@@ -475,35 +521,40 @@ pub(crate) fn rasterize_forward<T: Real>(bins: &TileBins<T>, width: usize, heigh
         .zip(res.n_contrib.par_chunks_mut(band))
         .zip(res.last.par_chunks_mut(band))
         .enumerate()
-        .for_each_init(RowLists::new, |lists, (ty, (((color, t_final), n_contrib), last))| {
-            lists.build(bins, ty);
-            for tx in 0..bins.tiles_x {
-                let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
-                let seg = &lists.splats[tx];
-                let blocks = match crate::simd::level() {
-                    // SAFETY: the CPU features each variant is compiled for were detected at run time.
-                    #[cfg(target_arch = "x86_64")]
-                    #[allow(unsafe_code)]
-                    crate::simd::Level::Avx512 => unsafe { forward_tile_avx512(seg, rect, bpr) },
-                    #[cfg(target_arch = "x86_64")]
-                    #[allow(unsafe_code)]
-                    crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(seg, rect, bpr) },
-                    _ => forward_tile(seg, rect, bpr),
-                };
-                let (x0, x1, y0, y1) = rect;
-                for py in y0..y1 {
-                    for px in x0..x1 {
-                        let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
-                        let o = &blocks[(py - y0) * bpr + blk];
-                        let g = (py - y0) * width + px;
-                        color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
-                        t_final[g] = o.t[k];
-                        n_contrib[g] = o.n_contrib[k];
-                        last[g] = o.last[k];
+        .for_each_init(
+            RowLists::new,
+            |lists, (ty, (((color, t_final), n_contrib), last))| {
+                lists.build(bins, ty);
+                for tx in 0..bins.tiles_x {
+                    let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
+                    let seg = &lists.splats[tx];
+                    let blocks = match crate::simd::level() {
+                        // SAFETY: the CPU features each variant is compiled for were detected at run time.
+                        #[cfg(target_arch = "x86_64")]
+                        #[allow(unsafe_code)]
+                        crate::simd::Level::Avx512 => unsafe {
+                            forward_tile_avx512(seg, rect, bpr)
+                        },
+                        #[cfg(target_arch = "x86_64")]
+                        #[allow(unsafe_code)]
+                        crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(seg, rect, bpr) },
+                        _ => forward_tile(seg, rect, bpr),
+                    };
+                    let (x0, x1, y0, y1) = rect;
+                    for py in y0..y1 {
+                        for px in x0..x1 {
+                            let (blk, k) = ((px - x0) / LANES, (px - x0) % LANES);
+                            let o = &blocks[(py - y0) * bpr + blk];
+                            let g = (py - y0) * width + px;
+                            color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
+                            t_final[g] = o.t[k];
+                            n_contrib[g] = o.n_contrib[k];
+                            last[g] = o.last[k];
+                        }
                     }
                 }
-            }
-        });
+            },
+        );
     res
 }
 
@@ -521,7 +572,13 @@ impl<T: Real> SplatGrad<T> {
     #[inline(always)]
     fn any_nonzero(&self) -> bool {
         let z = T::zero();
-        self.mean2d.iter().chain(&self.conic).chain(&self.col).any(|&v| v != z) || self.opac != z || self.z != z
+        self.mean2d
+            .iter()
+            .chain(&self.conic)
+            .chain(&self.col)
+            .any(|&v| v != z)
+            || self.opac != z
+            || self.z != z
     }
 
     #[inline(always)]
@@ -601,7 +658,8 @@ fn backward_tile<T: Real>(
                 o.v[c][k] = vc[c];
             }
             o.bg_term[k] = fwd.t_final[g]
-                * (v_alpha[g] - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
+                * (v_alpha[g]
+                    - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
         }
     }
     let one = T::one();
@@ -610,7 +668,8 @@ fn backward_tile<T: Real>(
     let thr = T::c(ALPHA_THRESHOLD);
     let ks = lane_offsets::<T>();
     #[allow(clippy::type_complexity)]
-    let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> = Vec::with_capacity(th * bpr);
+    let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> =
+        Vec::with_capacity(th * bpr);
     for li in (0..max_last as usize).rev() {
         let s = &seg[li];
         let sy0 = (s.y0 as usize).max(y0);
@@ -650,7 +709,10 @@ fn backward_tile<T: Real>(
                     let raw = s.opac * vis[k];
                     let clamped = raw > amax;
                     let alpha = if clamped { amax } else { raw };
-                    let ok = ((li as u32) < o.last[k]) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
+                    let ok = ((li as u32) < o.last[k])
+                        & (sg >= zero)
+                        & (sg <= s.sigma_cut)
+                        & (alpha >= thr);
                     // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
                     a[k] = if ok { alpha } else { zero };
                     gate[k] = if ok & !clamped { one } else { zero };
@@ -756,7 +818,16 @@ pub(crate) fn rasterize_backward<T: Real>(
             let mut out = Vec::new();
             for tx in 0..bins.tiles_x {
                 let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
-                let args = (&lists.splats[tx][..], fwd, background, v_color, v_alpha, rect, width, bpr);
+                let args = (
+                    &lists.splats[tx][..],
+                    fwd,
+                    background,
+                    v_color,
+                    v_alpha,
+                    rect,
+                    width,
+                    bpr,
+                );
                 let grads = match crate::simd::level() {
                     // SAFETY: the CPU features each variant is compiled for were detected at run time.
                     #[cfg(target_arch = "x86_64")]
@@ -765,9 +836,17 @@ pub(crate) fn rasterize_backward<T: Real>(
                     #[cfg(target_arch = "x86_64")]
                     #[allow(unsafe_code)]
                     crate::simd::Level::Avx2 => unsafe { backward_tile_avx2(args) },
-                    _ => backward_tile(args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7),
+                    _ => backward_tile(
+                        args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7,
+                    ),
                 };
-                out.extend(lists.ids[tx].iter().copied().zip(grads).filter(|(_, g)| g.any_nonzero()));
+                out.extend(
+                    lists.ids[tx]
+                        .iter()
+                        .copied()
+                        .zip(grads)
+                        .filter(|(_, g)| g.any_nonzero()),
+                );
             }
             out
         })

@@ -9,7 +9,9 @@ use crate::gaussians::Gaussians;
 use crate::project::{project_all, CamCtx, ScreenGrad};
 use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
 use crate::real::Real;
-use crate::render::{fold_cotangents, params_backward, Cotangents, Gradients, Render, RenderSettings};
+use crate::render::{
+    fold_cotangents, params_backward, Cotangents, Gradients, Render, RenderSettings,
+};
 
 /// Forward images of the reference renderer (same layout as [`Render`]).
 #[derive(Clone, Debug)]
@@ -109,7 +111,8 @@ pub fn render_reference<T: Real>(
     for py in 0..camera.height {
         for px in 0..camera.width {
             let p = py * camera.width + px;
-            let (list, tf) = pixel_contribs(&proj, &order, T::c(px as f64 + 0.5), T::c(py as f64 + 0.5));
+            let (list, tf) =
+                pixel_contribs(&proj, &order, T::c(px as f64 + 0.5), T::c(py as f64 + 0.5));
             let mut acc = [T::zero(); 4];
             for c in &list {
                 let g = &proj[c.gi];
@@ -151,7 +154,8 @@ pub fn render_reference_backward<T: Real>(
     for py in 0..camera.height {
         for px in 0..camera.width {
             let p = py * camera.width + px;
-            let (list, tf) = pixel_contribs(&proj, &order, T::c(px as f64 + 0.5), T::c(py as f64 + 0.5));
+            let (list, tf) =
+                pixel_contribs(&proj, &order, T::c(px as f64 + 0.5), T::c(py as f64 + 0.5));
             let v = vc[p];
             for k in 0..3 {
                 bg[k] = bg[k] + tf * v[k];

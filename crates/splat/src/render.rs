@@ -325,17 +325,31 @@ pub fn render_backward<T: Real>(
 ) -> Result<Gradients<T>> {
     gaussians.validate()?;
     settings.validate()?;
-    if fwd.projected.len() != gaussians.len() || fwd.width != camera.width || fwd.height != camera.height {
+    if fwd.projected.len() != gaussians.len()
+        || fwd.width != camera.width
+        || fwd.height != camera.height
+    {
         return Err(SplatError::shape(
             "forward pass",
-            format!("{} Gaussians at {}x{}", gaussians.len(), camera.width, camera.height),
-            format!("{} Gaussians at {}x{}", fwd.projected.len(), fwd.width, fwd.height),
+            format!(
+                "{} Gaussians at {}x{}",
+                gaussians.len(),
+                camera.width,
+                camera.height
+            ),
+            format!(
+                "{} Gaussians at {}x{}",
+                fwd.projected.len(),
+                fwd.width,
+                fwd.height
+            ),
         ));
     }
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
     let (vc, va) = fold_cotangents(fwd, cot)?;
     let (w, h) = (camera.width, camera.height);
-    let splat_grads = rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
+    let splat_grads =
+        rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
     let mut screen = vec![ScreenGrad::default(); gaussians.len()];
     for (vi, sg) in splat_grads.iter().enumerate() {
         let gi = fwd.bins.gauss_of[vi] as usize;
@@ -356,4 +370,3 @@ pub fn render_backward<T: Real>(
     }
     Ok(params_backward(gaussians, &cc, screen, bg))
 }
-

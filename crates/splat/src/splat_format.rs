@@ -31,7 +31,7 @@ impl SplatRecord {
 
 /// Parses `.splat` bytes into records; `path` is only used in error messages.
 pub fn parse_splat_records(path: &Path, bytes: &[u8]) -> Result<Vec<SplatRecord>> {
-    if bytes.len() % RECORD_BYTES != 0 {
+    if !bytes.len().is_multiple_of(RECORD_BYTES) {
         return Err(SplatError::file(
             path,
             format!(
@@ -57,11 +57,22 @@ pub fn parse_splat_records(path: &Path, bytes: &[u8]) -> Result<Vec<SplatRecord>
             rgba: [r[24], r[25], r[26], r[27]],
             rot_wxyz: [r[28], r[29], r[30], r[31]],
         };
-        if rec.position.iter().chain(rec.scale.iter()).any(|v| !v.is_finite()) {
-            return Err(SplatError::file(path, format!("record {i}: position or scale is not finite")));
+        if rec
+            .position
+            .iter()
+            .chain(rec.scale.iter())
+            .any(|v| !v.is_finite())
+        {
+            return Err(SplatError::file(
+                path,
+                format!("record {i}: position or scale is not finite"),
+            ));
         }
         if rec.scale.iter().any(|&s| s <= 0.0) {
-            return Err(SplatError::file(path, format!("record {i}: scale must be positive")));
+            return Err(SplatError::file(
+                path,
+                format!("record {i}: scale must be positive"),
+            ));
         }
         out.push(rec);
     }
@@ -118,12 +129,21 @@ pub fn gaussians_to_records(g: &Gaussians<f32>) -> Result<Vec<SplatRecord>> {
         })
         .collect();
     let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| key[a].partial_cmp(&key[b]).unwrap_or(std::cmp::Ordering::Equal));
+    order.sort_by(|&a, &b| {
+        key[a]
+            .partial_cmp(&key[b])
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     Ok(order
         .into_iter()
         .map(|i| {
             let q = &g.quats_wxyz[4 * i..4 * i + 4];
-            let qn = q.iter().map(|v| (*v as f64) * (*v as f64)).sum::<f64>().sqrt().max(1e-12);
+            let qn = q
+                .iter()
+                .map(|v| (*v as f64) * (*v as f64))
+                .sum::<f64>()
+                .sqrt()
+                .max(1e-12);
             let mut rgba = [0u8; 4];
             for c in 0..3 {
                 rgba[c] = quant(255.0 * (0.5 + SH_C0 * g.sh[i * k * 3 + c] as f64));

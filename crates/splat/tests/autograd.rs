@@ -1,5 +1,6 @@
 //! The candle adapter: gradients through candle autograd equal the direct backward, and a tiny
 //! optimisation (Adam on every Gaussian parameter) fits Gaussians to a target image.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 mod common;
 use candle_core::{Device, Tensor, Var};
@@ -22,7 +23,9 @@ fn vars(g: &Gaussians<f32>, cam: &Camera<f32>, bg: [f32; 3]) -> Vars {
     let d = Device::Cpu;
     let n = g.len();
     let k = g.num_coeffs();
-    let v = |data: &[f32], shape: &[usize]| Var::from_tensor(&Tensor::from_slice(data, shape, &d).expect("tensor")).expect("var");
+    let v = |data: &[f32], shape: &[usize]| {
+        Var::from_tensor(&Tensor::from_slice(data, shape, &d).expect("tensor")).expect("var")
+    };
     let pose: Vec<f32> = cam.cam_from_world.iter().flatten().copied().collect();
     Vars {
         means: v(&g.means, &[n, 3]),
@@ -65,10 +68,26 @@ fn candle_gradients_equal_the_direct_backward() {
     let ca = cotangents::<f32>(2, n);
     let cd = cotangents::<f32>(3, n);
     let d = Device::Cpu;
-    let loss = (out.rgb.mul(&Tensor::from_slice(&cr, (48, 64, 3), &d).expect("t")).expect("mul").sum_all().expect("s")
-        + out.alpha.mul(&Tensor::from_slice(&ca, (48, 64), &d).expect("t")).expect("mul").sum_all().expect("s"))
+    let loss = (out
+        .rgb
+        .mul(&Tensor::from_slice(&cr, (48, 64, 3), &d).expect("t"))
+        .expect("mul")
+        .sum_all()
+        .expect("s")
+        + out
+            .alpha
+            .mul(&Tensor::from_slice(&ca, (48, 64), &d).expect("t"))
+            .expect("mul")
+            .sum_all()
+            .expect("s"))
     .expect("add")
-    .add(&out.depth.mul(&Tensor::from_slice(&cd, (48, 64), &d).expect("t")).expect("mul").sum_all().expect("s"))
+    .add(
+        &out.depth
+            .mul(&Tensor::from_slice(&cd, (48, 64), &d).expect("t"))
+            .expect("mul")
+            .sum_all()
+            .expect("s"),
+    )
     .expect("add");
     let grads = loss.backward().expect("backward");
     let direct_fwd = render(&g, &cam, &s).expect("render");
@@ -90,8 +109,15 @@ fn candle_gradients_equal_the_direct_backward() {
         ("background", &v.bg, &direct.background.to_vec()),
         ("pose", &v.pose, &pose),
     ] {
-        let got = to_vec(grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}")));
-        assert_eq!(&got, want, "{name}: candle gradient differs from the direct backward");
+        let got = to_vec(
+            grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}")),
+        );
+        assert_eq!(
+            &got, want,
+            "{name}: candle gradient differs from the direct backward"
+        );
     }
 }
 
@@ -121,7 +147,13 @@ fn fitting_gaussians_to_a_target_lowers_the_loss_a_hundredfold() {
         *l += 0.3 * jitter();
     }
     let v = vars(&init, &cam, [0.0; 3]);
-    let params = vec![v.means.clone(), v.quats.clone(), v.log_scales.clone(), v.opac.clone(), v.sh.clone()];
+    let params = vec![
+        v.means.clone(),
+        v.quats.clone(),
+        v.log_scales.clone(),
+        v.opac.clone(),
+        v.sh.clone(),
+    ];
     let mut opt = candle_nn::AdamW::new(
         params,
         ParamsAdamW {
@@ -146,7 +178,14 @@ fn fitting_gaussians_to_a_target_lowers_the_loss_a_hundredfold() {
             &s,
         )
         .expect("rasterize");
-        let loss = out.rgb.sub(&target_rgb).expect("sub").sqr().expect("sqr").mean_all().expect("mean");
+        let loss = out
+            .rgb
+            .sub(&target_rgb)
+            .expect("sub")
+            .sqr()
+            .expect("sqr")
+            .mean_all()
+            .expect("mean");
         let l: f32 = loss.to_scalar().expect("scalar");
         first.get_or_insert(l);
         last = l;
@@ -154,5 +193,8 @@ fn fitting_gaussians_to_a_target_lowers_the_loss_a_hundredfold() {
     }
     let first = first.expect("ran");
     eprintln!("fit: MSE {first:.5} -> {last:.5} ({:.1}x)", first / last);
-    assert!(last * 100.0 < first, "loss fell only from {first} to {last}");
+    assert!(
+        last * 100.0 < first,
+        "loss fell only from {first} to {last}"
+    );
 }

@@ -1,6 +1,7 @@
 //! PLY and `.splat` I/O against every file in `$NEMOSPLAT_FIXTURES/ply/`: decoded values, byte-exact
 //! re-encoding, lossless round trips (ASCII, binary, degree 0 to 4), quantisation bounds of
 //! `.splat`, and clear errors for malformed or truncated files.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 mod common;
 use common::scenes::random_scene;
@@ -29,12 +30,26 @@ fn ply_fixtures_decode_exactly_and_reencode_byte_identically() {
         let get = |k: &str| t[k].f32();
         assert_eq!(g.means, get("means"), "{}: means", path.display());
         assert_eq!(g.quats_wxyz, get("quats_wxyz"), "{}: quats", path.display());
-        assert_eq!(g.log_scales, get("log_scales"), "{}: log_scales", path.display());
-        assert_eq!(g.opacity_logits, get("opacity_logits"), "{}: opacity", path.display());
+        assert_eq!(
+            g.log_scales,
+            get("log_scales"),
+            "{}: log_scales",
+            path.display()
+        );
+        assert_eq!(
+            g.opacity_logits,
+            get("opacity_logits"),
+            "{}: opacity",
+            path.display()
+        );
         assert_eq!(g.sh, get("sh"), "{}: sh", path.display());
         let bytes = std::fs::read(&path).expect("read");
         let ours = encode_ply(&g, PlyFormat::BinaryLittleEndian).expect("encode");
-        assert!(ours == bytes, "{}: re-encoded file differs from the fixture", path.display());
+        assert!(
+            ours == bytes,
+            "{}: re-encoded file differs from the fixture",
+            path.display()
+        );
         let meta = load_json(&base.with_extension("json"));
         let names: Vec<String> = meta["property_names"]
             .as_array()
@@ -42,7 +57,11 @@ fn ply_fixtures_decode_exactly_and_reencode_byte_identically() {
             .iter()
             .map(|v| v.as_str().expect("name").to_string())
             .collect();
-        assert_eq!(nemosplat_splat::ply::property_names(g.sh_degree), names, "property order");
+        assert_eq!(
+            nemosplat_splat::ply::property_names(g.sh_degree),
+            names,
+            "property order"
+        );
     }
 }
 
@@ -51,7 +70,11 @@ fn ply_round_trips_are_lossless_for_every_degree_and_format() {
     let dir = tempfile::tempdir().expect("tempdir");
     for degree in 0..=4 {
         let g = random_scene::<f32>(40 + degree as u64, 37, degree);
-        for fmt in [PlyFormat::Ascii, PlyFormat::BinaryLittleEndian, PlyFormat::BinaryBigEndian] {
+        for fmt in [
+            PlyFormat::Ascii,
+            PlyFormat::BinaryLittleEndian,
+            PlyFormat::BinaryBigEndian,
+        ] {
             let p = dir.path().join(format!("d{degree}_{fmt:?}.ply"));
             write_ply(&p, &g, fmt).expect("write");
             let back = read_ply(&p).expect("read back");
@@ -59,8 +82,14 @@ fn ply_round_trips_are_lossless_for_every_degree_and_format() {
         }
     }
     // Degree 4 has 72 f_rest properties.
-    let text = String::from_utf8_lossy(&encode_ply(&random_scene::<f32>(1, 2, 4), PlyFormat::Ascii).expect("enc")).into_owned();
-    assert!(text.contains("property float f_rest_71\n") && !text.contains("f_rest_72"), "degree 4 layout");
+    let text = String::from_utf8_lossy(
+        &encode_ply(&random_scene::<f32>(1, 2, 4), PlyFormat::Ascii).expect("enc"),
+    )
+    .into_owned();
+    assert!(
+        text.contains("property float f_rest_71\n") && !text.contains("f_rest_72"),
+        "degree 4 layout"
+    );
 }
 
 #[test]
@@ -69,15 +98,26 @@ fn ply_properties_are_found_by_name_in_any_order() {
     let bytes = encode_ply(&g, PlyFormat::Ascii).expect("enc");
     let text = String::from_utf8(bytes).expect("utf8");
     let (header, body) = text.split_once("end_header\n").expect("header");
-    let mut props: Vec<&str> = header.lines().filter(|l| l.starts_with("property")).collect();
-    let other: Vec<&str> = header.lines().filter(|l| !l.starts_with("property")).collect();
+    let mut props: Vec<&str> = header
+        .lines()
+        .filter(|l| l.starts_with("property"))
+        .collect();
+    let other: Vec<&str> = header
+        .lines()
+        .filter(|l| !l.starts_with("property"))
+        .collect();
     // Reverse the property order and every row with it.
     props.reverse();
     let rows: Vec<String> = body
         .lines()
         .map(|l| l.split(' ').rev().collect::<Vec<_>>().join(" "))
         .collect();
-    let shuffled = format!("{}\n{}\nend_header\n{}\n", other.join("\n"), props.join("\n"), rows.join("\n"));
+    let shuffled = format!(
+        "{}\n{}\nend_header\n{}\n",
+        other.join("\n"),
+        props.join("\n"),
+        rows.join("\n")
+    );
     let back = parse_ply(Path::new("shuffled.ply"), shuffled.as_bytes()).expect("parse");
     assert_eq!(back, g, "reordered properties");
 }
@@ -85,7 +125,10 @@ fn ply_properties_are_found_by_name_in_any_order() {
 fn expect_err(bytes: &[u8], needles: &[&str]) {
     let e = parse_ply(Path::new("bad/scene.ply"), bytes).expect_err("must fail");
     let msg = e.to_string();
-    assert!(msg.contains("bad/scene.ply"), "error must name the file: {msg}");
+    assert!(
+        msg.contains("bad/scene.ply"),
+        "error must name the file: {msg}"
+    );
     for n in needles {
         assert!(msg.contains(n), "error must mention `{n}`: {msg}");
     }
@@ -96,14 +139,21 @@ fn malformed_ply_files_give_clear_errors() {
     let g = random_scene::<f32>(4, 6, 3);
     let good = encode_ply(&g, PlyFormat::BinaryLittleEndian).expect("enc");
     // Truncated inside vertex 5: 62 properties of 4 bytes; cut 10 bytes into the last row.
-    let header_len = good.windows(11).position(|w| w == b"end_header\n").expect("hdr") + 11;
+    let header_len = good
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .expect("hdr")
+        + 11;
     let cut = &good[..header_len + 5 * 248 + 6];
     expect_err(cut, &["truncated", "vertex 5", "property `y`"]);
     let text = String::from_utf8_lossy(&good[..header_len]).into_owned();
     let drop_prop = text.replace("property float opacity\n", "");
     expect_err(drop_prop.as_bytes(), &["opacity"]);
     expect_err(b"plx\nformat ascii 1.0\nend_header\n", &["not a PLY"]);
-    expect_err(b"ply\nformat ascii 1.0\nelement vertex 1\n", &["end_header"]);
+    expect_err(
+        b"ply\nformat ascii 1.0\nelement vertex 1\n",
+        &["end_header"],
+    );
     let bad_rest = text.replace("property float f_rest_44\n", "");
     expect_err(bad_rest.as_bytes(), &["f_rest"]);
     let bad_type = text.replace("property float x\n", "property quaternion x\n");
@@ -135,15 +185,38 @@ fn splat_fixture_decodes_and_our_writer_reproduces_it_byte_for_byte() {
     let scale = expected["scale"].f32();
     let qd = expected["quat_wxyz_decoded"].f32();
     for (i, r) in recs.iter().enumerate() {
-        assert_eq!(r.position.to_vec(), pos[3 * i..3 * i + 3].to_vec(), "record {i} position");
-        assert_eq!(r.scale.to_vec(), scale[3 * i..3 * i + 3].to_vec(), "record {i} scale");
-        assert_eq!(r.rgba.map(|b| b as i32).to_vec(), rgba[4 * i..4 * i + 4].to_vec(), "record {i} rgba");
-        assert_eq!(r.rot_wxyz.map(|b| b as i32).to_vec(), rot[4 * i..4 * i + 4].to_vec(), "record {i} rot");
-        assert_eq!(r.quat_decoded().to_vec(), qd[4 * i..4 * i + 4].to_vec(), "record {i} decoded quat");
+        assert_eq!(
+            r.position.to_vec(),
+            pos[3 * i..3 * i + 3].to_vec(),
+            "record {i} position"
+        );
+        assert_eq!(
+            r.scale.to_vec(),
+            scale[3 * i..3 * i + 3].to_vec(),
+            "record {i} scale"
+        );
+        assert_eq!(
+            r.rgba.map(|b| b as i32).to_vec(),
+            rgba[4 * i..4 * i + 4].to_vec(),
+            "record {i} rgba"
+        );
+        assert_eq!(
+            r.rot_wxyz.map(|b| b as i32).to_vec(),
+            rot[4 * i..4 * i + 4].to_vec(),
+            "record {i} rot"
+        );
+        assert_eq!(
+            r.quat_decoded().to_vec(),
+            qd[4 * i..4 * i + 4].to_vec(),
+            "record {i} decoded quat"
+        );
     }
     let g = read_ply(&root.join("gaussians_deg3.ply")).expect("ply");
-    let ours = parse_splat_records(&splat, &encode_splat(&gaussians_to_records(&g).expect("records")))
-        .expect("reparse");
+    let ours = parse_splat_records(
+        &splat,
+        &encode_splat(&gaussians_to_records(&g).expect("records")),
+    )
+    .expect("reparse");
     // Every byte is identical except the linear scales: convert.py takes numpy's float32 `exp`
     // (SIMD, up to ~2.5 ulp off), ours is correctly rounded, so they may differ by a few ulp.
     for (i, (a, b)) in ours.iter().zip(&recs).enumerate() {
@@ -152,7 +225,12 @@ fn splat_fixture_decodes_and_our_writer_reproduces_it_byte_for_byte() {
         assert_eq!(a.rot_wxyz, b.rot_wxyz, "record {i}: rotation");
         for k in 0..3 {
             let ulps = (a.scale[k].to_bits() as i64 - b.scale[k].to_bits() as i64).abs();
-            assert!(ulps <= 3, "record {i}: scale {} vs {} ({ulps} ulp)", a.scale[k], b.scale[k]);
+            assert!(
+                ulps <= 3,
+                "record {i}: scale {} vs {} ({ulps} ulp)",
+                a.scale[k],
+                b.scale[k]
+            );
         }
     }
     let back = read_splat(&splat).expect("read_splat");
@@ -176,13 +254,27 @@ fn splat_round_trip_is_within_quantisation() {
     for (a, b) in recs.iter().zip(&recs2) {
         assert_eq!(a.position, b.position, "position");
         for k in 0..3 {
-            assert!((a.scale[k] - b.scale[k]).abs() <= 1e-6 * a.scale[k], "scale");
+            assert!(
+                (a.scale[k] - b.scale[k]).abs() <= 1e-6 * a.scale[k],
+                "scale"
+            );
         }
         for k in 0..4 {
-            assert!((a.rgba[k] as i32 - b.rgba[k] as i32).abs() <= 1, "rgba {:?} vs {:?}", a.rgba, b.rgba);
-            assert!((a.rot_wxyz[k] as i32 - b.rot_wxyz[k] as i32).abs() <= 1, "rot");
+            assert!(
+                (a.rgba[k] as i32 - b.rgba[k] as i32).abs() <= 1,
+                "rgba {:?} vs {:?}",
+                a.rgba,
+                b.rgba
+            );
+            assert!(
+                (a.rot_wxyz[k] as i32 - b.rot_wxyz[k] as i32).abs() <= 1,
+                "rot"
+            );
         }
     }
     let e = parse_splat_records(Path::new("x.splat"), &[0u8; 45]).expect_err("truncated");
-    assert!(e.to_string().contains("x.splat") && e.to_string().contains("record 1"), "{e}");
+    assert!(
+        e.to_string().contains("x.splat") && e.to_string().contains("record 1"),
+        "{e}"
+    );
 }

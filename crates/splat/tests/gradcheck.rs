@@ -2,10 +2,13 @@
 //! logits, SH (degrees 0 to 4), background, the 16 entries of `cam_from_world` and the left
 //! perturbation xi, for both rasterize modes and all four image outputs. Central differences with
 //! a step of 1e-8: larger steps cross the discrete alpha/T thresholds (fixture README).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 mod common;
 use common::scenes::*;
-use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RasterizeMode, RenderSettings};
+use nemosplat_splat::{
+    render, render_backward, Camera, Cotangents, Gaussians, RasterizeMode, RenderSettings,
+};
 
 const H: f64 = 1e-8;
 
@@ -19,7 +22,10 @@ struct Cots {
 fn loss(g: &Gaussians<f64>, cam: &Camera<f64>, s: &RenderSettings<f64>, c: &Cots) -> f64 {
     let r = render(g, cam, s).expect("render");
     let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-    dot(&r.rgb, &c.rgb) + dot(&r.alpha, &c.alpha) + dot(&r.depth, &c.depth) + dot(&r.depth_expected, &c.ed)
+    dot(&r.rgb, &c.rgb)
+        + dot(&r.alpha, &c.alpha)
+        + dot(&r.depth, &c.depth)
+        + dot(&r.depth_expected, &c.ed)
 }
 
 fn compare(what: &str, fd: &[f64], an: &[f64]) {
@@ -48,11 +54,20 @@ fn check_scene(seed: u64, degree: usize, mode: RasterizeMode) {
     let c = Cots {
         rgb: cotangents(seed + 1, 3 * n),
         alpha: cotangents(seed + 2, n),
-        depth: cotangents::<f64>(seed + 3, n).iter().map(|v| v * 0.1).collect(),
-        ed: cotangents::<f64>(seed + 4, n).iter().map(|v| v * 0.1).collect(),
+        depth: cotangents::<f64>(seed + 3, n)
+            .iter()
+            .map(|v| v * 0.1)
+            .collect(),
+        ed: cotangents::<f64>(seed + 4, n)
+            .iter()
+            .map(|v| v * 0.1)
+            .collect(),
     };
     let fwd = render(&g, &cam, &s).expect("render");
-    assert!(fwd.num_visible() >= 8, "scene {seed}: too few visible Gaussians");
+    assert!(
+        fwd.num_visible() >= 8,
+        "scene {seed}: too few visible Gaussians"
+    );
     let cot = Cotangents {
         rgb: Some(&c.rgb),
         alpha: Some(&c.alpha),
@@ -67,7 +82,11 @@ fn check_scene(seed: u64, degree: usize, mode: RasterizeMode) {
         ("means", |g| &mut g.means, &an.means),
         ("quats_wxyz", |g| &mut g.quats_wxyz, &an.quats_wxyz),
         ("log_scales", |g| &mut g.log_scales, &an.log_scales),
-        ("opacity_logits", |g| &mut g.opacity_logits, &an.opacity_logits),
+        (
+            "opacity_logits",
+            |g| &mut g.opacity_logits,
+            &an.opacity_logits,
+        ),
         ("sh", |g| &mut g.sh, &an.sh),
     ];
     for (name, field, grad) in fields {
@@ -118,7 +137,8 @@ fn check_scene(seed: u64, degree: usize, mode: RasterizeMode) {
                 let mut c2 = cam.clone();
                 for i in 0..4 {
                     for j in 0..4 {
-                        c2.cam_from_world[i][j] = (0..4).map(|m| hat[i][m] * cam.cam_from_world[m][j]).sum();
+                        c2.cam_from_world[i][j] =
+                            (0..4).map(|m| hat[i][m] * cam.cam_from_world[m][j]).sum();
                     }
                 }
                 loss(&g, &c2, &s, &c)

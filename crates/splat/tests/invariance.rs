@@ -1,12 +1,14 @@
 //! Invariance tests of the tile rasterizer: determinism (also across thread counts), culled
 //! Gaussians change nothing, an empty scene gives the background, the tile size changes no pixel,
 //! and the tile rasterizer agrees with the plain per-pixel reference implementation.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 mod common;
 use common::scenes::*;
 use nemosplat_splat::reference::{render_reference, render_reference_backward};
 use nemosplat_splat::{
-    render, render_backward, Camera, Cotangents, Gaussians, Gradients, RasterizeMode, Render, RenderSettings,
+    render, render_backward, Camera, Cotangents, Gaussians, Gradients, RasterizeMode, Render,
+    RenderSettings,
 };
 
 fn settings(mode: RasterizeMode) -> RenderSettings<f32> {
@@ -17,7 +19,11 @@ fn settings(mode: RasterizeMode) -> RenderSettings<f32> {
     }
 }
 
-fn fwd_bwd(g: &Gaussians<f32>, cam: &Camera<f32>, s: &RenderSettings<f32>) -> (Render<f32>, Gradients<f32>) {
+fn fwd_bwd(
+    g: &Gaussians<f32>,
+    cam: &Camera<f32>,
+    s: &RenderSettings<f32>,
+) -> (Render<f32>, Gradients<f32>) {
     let r = render(g, cam, s).expect("render");
     let n = cam.width * cam.height;
     let cr = cotangents::<f32>(5, 3 * n);
@@ -41,14 +47,32 @@ fn assert_same_images(a: &Render<f32>, b: &Render<f32>, what: &str) {
 }
 
 fn assert_same_grads(a: &Gradients<f32>, b: &Gradients<f32>, n: usize, what: &str) {
-    assert!(a.means[..3 * n] == b.means[..3 * n], "{what}: grad means differ");
-    assert!(a.quats_wxyz[..4 * n] == b.quats_wxyz[..4 * n], "{what}: grad quats differ");
-    assert!(a.log_scales[..3 * n] == b.log_scales[..3 * n], "{what}: grad scales differ");
-    assert!(a.opacity_logits[..n] == b.opacity_logits[..n], "{what}: grad opacities differ");
+    assert!(
+        a.means[..3 * n] == b.means[..3 * n],
+        "{what}: grad means differ"
+    );
+    assert!(
+        a.quats_wxyz[..4 * n] == b.quats_wxyz[..4 * n],
+        "{what}: grad quats differ"
+    );
+    assert!(
+        a.log_scales[..3 * n] == b.log_scales[..3 * n],
+        "{what}: grad scales differ"
+    );
+    assert!(
+        a.opacity_logits[..n] == b.opacity_logits[..n],
+        "{what}: grad opacities differ"
+    );
     let k = a.sh.len() / a.opacity_logits.len().max(1);
     assert!(a.sh[..k * n] == b.sh[..k * n], "{what}: grad sh differ");
-    assert!(a.background == b.background, "{what}: grad background differs");
-    assert!(a.cam_from_world == b.cam_from_world, "{what}: grad pose differs");
+    assert!(
+        a.background == b.background,
+        "{what}: grad background differs"
+    );
+    assert!(
+        a.cam_from_world == b.cam_from_world,
+        "{what}: grad pose differs"
+    );
 }
 
 #[test]
@@ -61,7 +85,10 @@ fn rerender_is_bit_identical_for_1_and_2_threads() {
     assert_same_images(&r0, &r1, "re-render");
     assert_same_grads(&g0, &g1, g.len(), "re-render");
     for threads in [1, 2] {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
         let (rt, gt) = pool.install(|| fwd_bwd(&g, &cam, &s));
         assert_same_images(&r0, &rt, &format!("{threads} threads"));
         assert_same_grads(&g0, &gt, g.len(), &format!("{threads} threads"));
@@ -73,11 +100,11 @@ fn culled_extras(degree: usize) -> Gaussians<f32> {
     let k = nemosplat_splat::num_sh_coeffs(degree);
     let mut g = Gaussians::empty(degree);
     let cases: [([f32; 3], f32, f32); 5] = [
-        ([0.0, 0.0, -3.0], -2.3, 2.0),   // behind the camera
-        ([0.0, 0.0, 0.005], -2.3, 2.0),  // before the near plane
-        ([0.0, 0.0, 2e10], 5.0, 2.0),    // beyond the far plane
-        ([0.0, 0.0, 3.0], -2.3, -7.0),   // opacity < 1/255
-        ([40.0, 0.0, 3.0], -2.3, 2.0),   // off-screen
+        ([0.0, 0.0, -3.0], -2.3, 2.0),  // behind the camera
+        ([0.0, 0.0, 0.005], -2.3, 2.0), // before the near plane
+        ([0.0, 0.0, 2e10], 5.0, 2.0),   // beyond the far plane
+        ([0.0, 0.0, 3.0], -2.3, -7.0),  // opacity < 1/255
+        ([40.0, 0.0, 3.0], -2.3, 2.0),  // off-screen
     ];
     for (m, ls, lo) in cases {
         g.means.extend(m);
@@ -115,11 +142,20 @@ fn culled_gaussians_change_nothing() {
         let mut g2 = g.clone();
         g2.extend(&culled_extras(2)).expect("extend");
         let (r1, g1) = fwd_bwd(&g2, &cam, &s);
-        assert!(r1.projected[g.len()..].iter().all(|p| !p.visible()), "extras must all be culled");
+        assert!(
+            r1.projected[g.len()..].iter().all(|p| !p.visible()),
+            "extras must all be culled"
+        );
         assert_same_images(&r0, &r1, "with culled extras");
         assert_same_grads(&g0, &g1, g.len(), "with culled extras");
-        assert!(g1.means[3 * g.len()..].iter().all(|&v| v == 0.0), "culled Gaussians get zero gradient");
-        assert!(g1.sh[g0.sh.len()..].iter().all(|&v| v == 0.0), "culled Gaussians get zero SH gradient");
+        assert!(
+            g1.means[3 * g.len()..].iter().all(|&v| v == 0.0),
+            "culled Gaussians get zero gradient"
+        );
+        assert!(
+            g1.sh[g0.sh.len()..].iter().all(|&v| v == 0.0),
+            "culled Gaussians get zero SH gradient"
+        );
     }
 }
 
@@ -130,11 +166,17 @@ fn empty_scene_gives_the_background() {
     for g in [Gaussians::<f32>::empty(0), culled_extras(1)] {
         let r = render(&g, &cam, &s).expect("render");
         for p in 0..37 * 23 {
-            assert!(r.rgb[3 * p..3 * p + 3] == s.background, "pixel {p} is not the background");
+            assert!(
+                r.rgb[3 * p..3 * p + 3] == s.background,
+                "pixel {p} is not the background"
+            );
         }
         assert!(r.alpha.iter().all(|&a| a == 0.0), "alpha must be 0");
         assert!(r.depth.iter().all(|&d| d == 0.0), "depth must be 0");
-        assert!(r.depth_expected.iter().all(|&d| d == 0.0), "expected depth must be 0");
+        assert!(
+            r.depth_expected.iter().all(|&d| d == 0.0),
+            "expected depth must be 0"
+        );
     }
 }
 
@@ -151,14 +193,21 @@ fn tile_size_changes_no_pixel() {
         // Gradients are summed over tiles in another grouping: equal up to rounding.
         let m = g16.means.iter().fold(0f32, |a, v| a.max(v.abs()));
         for (a, b) in gr.means.iter().zip(&g16.means) {
-            assert!((a - b).abs() <= 1e-4 * m, "tile size {ts}: grad means {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-4 * m,
+                "tile size {ts}: grad means {a} vs {b}"
+            );
         }
     }
 }
 
 #[test]
 fn tile_rasterizer_matches_the_reference() {
-    for (seed, degree, mode) in [(21, 0, RasterizeMode::Classic), (22, 3, RasterizeMode::Antialiased), (23, 4, RasterizeMode::Classic)] {
+    for (seed, degree, mode) in [
+        (21, 0, RasterizeMode::Classic),
+        (22, 3, RasterizeMode::Antialiased),
+        (23, 4, RasterizeMode::Classic),
+    ] {
         // Dense enough that many pixels hit the transmittance stop.
         let mut g = random_scene::<f32>(seed, 1500, degree);
         for v in g.opacity_logits.iter_mut() {
@@ -168,10 +217,20 @@ fn tile_rasterizer_matches_the_reference() {
         let s = settings(mode);
         let (r, gr) = fwd_bwd(&g, &cam, &s);
         let rr = render_reference(&g, &cam, &s).expect("reference");
-        assert!(r.n_contrib == rr.n_contrib, "seed {seed}: n_contrib differs from the reference");
-        for (name, a, b) in [("rgb", &r.rgb, &rr.rgb), ("alpha", &r.alpha, &rr.alpha), ("depth", &r.depth, &rr.depth)] {
+        assert!(
+            r.n_contrib == rr.n_contrib,
+            "seed {seed}: n_contrib differs from the reference"
+        );
+        for (name, a, b) in [
+            ("rgb", &r.rgb, &rr.rgb),
+            ("alpha", &r.alpha, &rr.alpha),
+            ("depth", &r.depth, &rr.depth),
+        ] {
             for (x, y) in a.iter().zip(b.iter()) {
-                assert!((x - y).abs() <= 1e-6 * y.abs().max(1.0), "seed {seed}: {name} {x} vs reference {y}");
+                assert!(
+                    (x - y).abs() <= 1e-6 * y.abs().max(1.0),
+                    "seed {seed}: {name} {x} vs reference {y}"
+                );
             }
         }
         let n = cam.width * cam.height;
@@ -201,7 +260,10 @@ fn tile_rasterizer_matches_the_reference() {
             }
         }
         let tpix = r.transmittance().iter().filter(|&&t| t < 1e-3).count();
-        assert!(tpix > 0 || seed != 21, "seed {seed}: expected some pixels near the T stop");
+        assert!(
+            tpix > 0 || seed != 21,
+            "seed {seed}: expected some pixels near the T stop"
+        );
     }
 }
 
@@ -219,8 +281,14 @@ fn bad_inputs_are_errors_not_panics() {
     assert!(e.to_string().contains("opacity_logits"), "{e}");
     let mut c2 = cam.clone();
     c2.fx = -1.0;
-    assert!(render(&random_scene::<f32>(1, 4, 1), &c2, &s).is_err(), "negative focal must fail");
+    assert!(
+        render(&random_scene::<f32>(1, 4, 1), &c2, &s).is_err(),
+        "negative focal must fail"
+    );
     let mut c3 = cam.clone();
     c3.cam_from_world = [[0.0; 4]; 4];
-    assert!(render(&random_scene::<f32>(1, 4, 1), &c3, &s).is_err(), "singular pose must fail");
+    assert!(
+        render(&random_scene::<f32>(1, 4, 1), &c3, &s).is_err(),
+        "singular pose must fail"
+    );
 }

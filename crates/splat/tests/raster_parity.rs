@@ -1,6 +1,7 @@
 //! Parity of the rasterizer against every gsplat 1.5.3 case in `$NEMOSPLAT_FIXTURES/raster/`:
 //! forward outputs, intermediates, culling decisions and every gradient, in float32 (tolerances of
 //! the fixture README) and float64 (much tighter: same decisions, same formulas).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 mod common;
 use common::*;
@@ -40,7 +41,13 @@ fn run<T: Real>(case: &RasterCase) -> Port {
         tile_size: 16,
     };
     let r: Render<T> = render(&g, &cam, &s).expect("render");
-    let c = |k: &str| case.arr(k).data.iter().map(|&v| T::c(v)).collect::<Vec<T>>();
+    let c = |k: &str| {
+        case.arr(k)
+            .data
+            .iter()
+            .map(|&v| T::c(v))
+            .collect::<Vec<T>>()
+    };
     let (cr, ca, cd) = (c("cot_rgb"), c("cot_alpha"), c("cot_depth"));
     let cot = Cotangents {
         rgb: Some(&cr),
@@ -50,7 +57,9 @@ fn run<T: Real>(case: &RasterCase) -> Port {
     };
     let gr = render_backward(&g, &cam, &s, &r, &cot).expect("backward");
     let p = &r.projected;
-    let flat = |f: &dyn Fn(&nemosplat_splat::Projected<T>) -> Vec<f64>| p.iter().flat_map(f).collect::<Vec<f64>>();
+    let flat = |f: &dyn Fn(&nemosplat_splat::Projected<T>) -> Vec<f64>| {
+        p.iter().flat_map(f).collect::<Vec<f64>>()
+    };
     let scr = &gr.screen;
     let grads = vec![
         ("grad_means", f64v(&gr.means)),
@@ -59,12 +68,34 @@ fn run<T: Real>(case: &RasterCase) -> Port {
         ("grad_opacity_logits", f64v(&gr.opacity_logits)),
         ("grad_sh", f64v(&gr.sh)),
         ("grad_background", f64v(&gr.background)),
-        ("grad_viewmat_cam_from_world", gr.cam_from_world.iter().flatten().map(|v| v.f64()).collect()),
-        ("grad_means2d", scr.iter().flat_map(|s| s.mean2d.map(|v| v.f64())).collect()),
-        ("grad_conics", scr.iter().flat_map(|s| s.conic.map(|v| v.f64())).collect()),
-        ("grad_gaussian_depths", scr.iter().map(|s| s.depth.f64()).collect()),
-        ("grad_colors", scr.iter().flat_map(|s| s.color.map(|v| v.f64())).collect()),
-        ("grad_opacities_eff", scr.iter().map(|s| s.opacity_eff.f64()).collect()),
+        (
+            "grad_viewmat_cam_from_world",
+            gr.cam_from_world
+                .iter()
+                .flatten()
+                .map(|v| v.f64())
+                .collect(),
+        ),
+        (
+            "grad_means2d",
+            scr.iter().flat_map(|s| s.mean2d.map(|v| v.f64())).collect(),
+        ),
+        (
+            "grad_conics",
+            scr.iter().flat_map(|s| s.conic.map(|v| v.f64())).collect(),
+        ),
+        (
+            "grad_gaussian_depths",
+            scr.iter().map(|s| s.depth.f64()).collect(),
+        ),
+        (
+            "grad_colors",
+            scr.iter().flat_map(|s| s.color.map(|v| v.f64())).collect(),
+        ),
+        (
+            "grad_opacities_eff",
+            scr.iter().map(|s| s.opacity_eff.f64()).collect(),
+        ),
     ];
     Port {
         rgb: f64v(&r.rgb),
@@ -92,27 +123,48 @@ fn check(case: &RasterCase, port: &Port, scale: f64, label: &str) {
     let refa = |k: &str| case.arr(&format!("{k}_f64")).data.clone();
     // Exact integer decisions.
     assert_eq!(port.visible, case.arr("visible").i32(), "{name}: visible");
-    assert_eq!(port.cull, case.arr("cull_reason").i32(), "{name}: cull_reason");
+    assert_eq!(
+        port.cull,
+        case.arr("cull_reason").i32(),
+        "{name}: cull_reason"
+    );
     assert_eq!(port.radii, case.arr("radii").i32(), "{name}: radii");
-    assert_eq!(port.n_contrib, case.arr("n_contrib").i32(), "{name}: n_contrib");
+    assert_eq!(
+        port.n_contrib,
+        case.arr("n_contrib").i32(),
+        "{name}: n_contrib"
+    );
     // Forward images.
     let (d, _) = max_diff(&port.rgb, &refa("rgb"), None);
     assert!(d <= 1e-5 * scale, "{name}: rgb max |diff| {d:.3e}");
     let (d, _) = max_diff(&port.alpha, &refa("alpha"), None);
     assert!(d <= 1e-5 * scale, "{name}: alpha max |diff| {d:.3e}");
     let (d, m) = max_diff(&port.depth, &refa("depth"), None);
-    assert!(d <= 1e-5 * scale * m.max(1.0), "{name}: depth max |diff| {d:.3e}");
+    assert!(
+        d <= 1e-5 * scale * m.max(1.0),
+        "{name}: depth max |diff| {d:.3e}"
+    );
     let (d, m) = max_diff(&port.depth_expected, &refa("depth_expected"), None);
-    assert!(d <= 2e-5 * scale * m.max(1.0), "{name}: depth_expected max |diff| {d:.3e}");
+    assert!(
+        d <= 2e-5 * scale * m.max(1.0),
+        "{name}: depth_expected max |diff| {d:.3e}"
+    );
     // Intermediates, visible only.
     let vis: Vec<bool> = port.visible.iter().map(|&v| v == 1).collect();
-    let rep = |k: usize| vis.iter().flat_map(|&v| std::iter::repeat_n(v, k)).collect::<Vec<bool>>();
+    let rep = |k: usize| {
+        vis.iter()
+            .flat_map(|&v| std::iter::repeat_n(v, k))
+            .collect::<Vec<bool>>()
+    };
     let (d, _) = max_diff(&port.means2d, &refa("means2d"), Some(&rep(2)));
     assert!(d <= 1e-4 * scale, "{name}: means2d {d:.3e}");
     let (d, _) = max_diff(&port.depths, &refa("gaussian_depths"), Some(&vis));
     assert!(d <= 1e-5 * scale, "{name}: gaussian_depths {d:.3e}");
     let (d, m) = max_diff(&port.conics, &refa("conics"), Some(&rep(3)));
-    assert!(d <= 1e-4 * scale * m, "{name}: conics {d:.3e} of max {m:.3e}");
+    assert!(
+        d <= 1e-4 * scale * m,
+        "{name}: conics {d:.3e} of max {m:.3e}"
+    );
     let (d, _) = max_diff(&port.colors, &refa("colors"), Some(&rep(3)));
     assert!(d <= 1e-5 * scale, "{name}: colors {d:.3e}");
     let (d, _) = max_diff(&port.opac_eff, &refa("opacities_eff"), Some(&vis));
@@ -127,7 +179,10 @@ fn check(case: &RasterCase, port: &Port, scale: f64, label: &str) {
     }
     let xr = refa("grad_xi_left");
     let (d, m) = max_diff(&port.xi, &xr, None);
-    assert!(d <= 1e-4 * scale * m.max(1e-12), "{name}: grad_xi_left {d:.3e} of {m:.3e}");
+    assert!(
+        d <= 1e-4 * scale * m.max(1e-12),
+        "{name}: grad_xi_left {d:.3e} of {m:.3e}"
+    );
 }
 
 #[test]

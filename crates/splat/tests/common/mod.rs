@@ -1,5 +1,5 @@
 //! Fixture loading shared by the integration tests.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use nemosplat_splat::{Camera, Gaussians, RasterizeMode, RenderSettings};
 use safetensors::{Dtype, SafeTensors};
@@ -30,13 +30,19 @@ pub fn cases(kind: &str) -> Vec<PathBuf> {
     if let Ok(rd) = std::fs::read_dir(&dir) {
         for e in rd.flatten() {
             let p = e.path();
-            if p.extension().is_some_and(|x| x == "safetensors") && p.with_extension("json").exists() {
+            if p.extension().is_some_and(|x| x == "safetensors")
+                && p.with_extension("json").exists()
+            {
                 out.push(p.with_extension(""));
             }
         }
     }
     out.sort();
-    assert!(!out.is_empty(), "no fixture cases found in {}", dir.display());
+    assert!(
+        !out.is_empty(),
+        "no fixture cases found in {}",
+        dir.display()
+    );
     out
 }
 
@@ -63,20 +69,34 @@ pub fn load_safetensors(path: &Path) -> HashMap<String, Arr> {
     for (name, view) in st.tensors() {
         let b = view.data();
         let data: Vec<f64> = match view.dtype() {
-            Dtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64).collect(),
+            Dtype::F32 => b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
+                .collect(),
             Dtype::F64 => b
                 .chunks_exact(8)
                 .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
                 .collect(),
-            Dtype::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64).collect(),
+            Dtype::I32 => b
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
+                .collect(),
             Dtype::I64 => b
                 .chunks_exact(8)
-                .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f64)
+                .map(|c| {
+                    i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f64
+                })
                 .collect(),
             Dtype::U8 => b.iter().map(|&v| v as f64).collect(),
             other => panic!("{}: unsupported dtype {other:?} for {name}", path.display()),
         };
-        out.insert(name.to_string(), Arr { shape: view.shape().to_vec(), data });
+        out.insert(
+            name.to_string(),
+            Arr {
+                shape: view.shape().to_vec(),
+                data,
+            },
+        );
     }
     out
 }
@@ -100,7 +120,10 @@ impl RasterCase {
     pub fn load(base: &Path) -> Self {
         let t = load_safetensors(&base.with_extension("safetensors"));
         let json = load_json(&base.with_extension("json"));
-        let get = |k: &str| t.get(k).unwrap_or_else(|| panic!("{}: missing key {k}", base.display()));
+        let get = |k: &str| {
+            t.get(k)
+                .unwrap_or_else(|| panic!("{}: missing key {k}", base.display()))
+        };
         let sh_degree = json["sh_degree"].as_u64().expect("sh_degree") as usize;
         let gaussians = Gaussians {
             means: get("means").f32(),
@@ -131,14 +154,22 @@ impl RasterCase {
         };
         let bg = get("background").f32();
         let settings = RenderSettings {
-            mode: json["rasterize_mode"].as_str().expect("mode").parse::<RasterizeMode>().expect("mode"),
+            mode: json["rasterize_mode"]
+                .as_str()
+                .expect("mode")
+                .parse::<RasterizeMode>()
+                .expect("mode"),
             background: [bg[0], bg[1], bg[2]],
             eps2d: json["eps2d"].as_f64().expect("eps2d") as f32,
             radius_clip: json["radius_clip"].as_f64().expect("radius_clip") as f32,
             tile_size: 16,
         };
         RasterCase {
-            name: base.file_name().expect("name").to_string_lossy().into_owned(),
+            name: base
+                .file_name()
+                .expect("name")
+                .to_string_lossy()
+                .into_owned(),
             t,
             json,
             gaussians,
@@ -148,7 +179,9 @@ impl RasterCase {
     }
 
     pub fn arr(&self, k: &str) -> &Arr {
-        self.t.get(k).unwrap_or_else(|| panic!("{}: missing key {k}", self.name))
+        self.t
+            .get(k)
+            .unwrap_or_else(|| panic!("{}: missing key {k}", self.name))
     }
 }
 
@@ -169,7 +202,13 @@ pub fn max_diff(a: &[f64], b: &[f64], mask: Option<&[bool]>) -> (f64, f64) {
 
 /// The fixture README's gradient test: |a - r| <= 1e-3 |r| + 1e-4 max|r| for every element.
 pub fn grad_close(name: &str, case: &str, a: &[f64], r: &[f64], rel: f64, floor: f64) {
-    assert_eq!(a.len(), r.len(), "{case}/{name}: length {} vs {}", a.len(), r.len());
+    assert_eq!(
+        a.len(),
+        r.len(),
+        "{case}/{name}: length {} vs {}",
+        a.len(),
+        r.len()
+    );
     let m = r.iter().fold(0f64, |acc, v| acc.max(v.abs()));
     let mut worst = (0usize, 0f64);
     for i in 0..a.len() {

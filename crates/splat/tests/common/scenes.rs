@@ -1,5 +1,5 @@
 //! Seeded random scenes for the property tests.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use nemosplat_splat::{num_sh_coeffs, Camera, Gaussians, Real};
 use rand::{Rng, SeedableRng};
@@ -18,8 +18,10 @@ pub fn random_scene<T: Real>(seed: u64, n: usize, degree: usize) -> Gaussians<T>
             T::c(rng.gen_range(-0.35..0.35) * z),
             T::c(z),
         ]);
-        g.quats_wxyz.extend((0..4).map(|_| T::c(rng.gen_range(-1.0..1.0))));
-        g.log_scales.extend((0..3).map(|_| T::c(rng.gen_range(-2.6..-1.2))));
+        g.quats_wxyz
+            .extend((0..4).map(|_| T::c(rng.gen_range(-1.0..1.0))));
+        g.log_scales
+            .extend((0..3).map(|_| T::c(rng.gen_range(-2.6..-1.2))));
         g.opacity_logits.push(T::c(rng.gen_range(-1.5..2.5)));
         for kk in 0..k {
             for _ in 0..3 {

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Sets up NemoSplat-rs on a fresh machine and runs the main job on the embedded default.
+# Today the main job is the renderer: it writes the built-in benchmark scene (100k random
+# Gaussians, SH degree 3) and renders it to out/render.png, out/depth.png and out/render.safetensors.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "error: cargo (Rust toolchain) is required" >&2
+  exit 1
+fi
+
+echo "== building (release; the first build compiles candle and takes a few minutes)"
+cargo build --release --locked -p nemosplat-cli
+
+mkdir -p out
+bin=target/release/nemosplat
+echo "== main job: render the embedded default scene"
+"$bin" bench scene --n 100000 --out out/scene.ply --camera out/camera.json --size 640x480
+"$bin" render --scene out/scene.ply --camera out/camera.json --out out/render.png \
+  --depth out/depth.png --raw out/render.safetensors --background 0.05,0.2,0.3
+echo "== done: open out/render.png (depth in out/depth.png, millimetres as 16-bit)"
