@@ -57,7 +57,11 @@ pub fn bench_camera(w: usize, h: usize) -> Camera<f32> {
 fn write_scene(a: &BenchSceneArgs) -> Result<()> {
     let (w, h) = parse_size(&a.size)?;
     let g = bench_scene(a.n, a.seed);
-    nemosplat_splat::ply::write_ply(&a.out, &g, nemosplat_splat::ply::PlyFormat::BinaryLittleEndian)?;
+    nemosplat_splat::ply::write_ply(
+        &a.out,
+        &g,
+        nemosplat_splat::ply::PlyFormat::BinaryLittleEndian,
+    )?;
     if let Some(p) = &a.camera {
         let c = bench_camera(w, h);
         let file = nemosplat_splat::CameraFile {

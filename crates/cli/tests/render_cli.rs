@@ -15,7 +15,15 @@ fn nemosplat() -> Command {
     Command::new(env!("CARGO_BIN_EXE_nemosplat"))
 }
 
-fn write_camera(path: &Path, w: usize, h: usize, k: [f32; 4], m: [[f32; 4]; 4], near: f32, far: f32) {
+fn write_camera(
+    path: &Path,
+    w: usize,
+    h: usize,
+    k: [f32; 4],
+    m: [[f32; 4]; 4],
+    near: f32,
+    far: f32,
+) {
     let cam = serde_json::json!({
         "width": w, "height": h, "fx": k[0], "fy": k[1], "cx": k[2], "cy": k[3],
         "cam_from_world": m, "near": near, "far": far,
@@ -36,7 +44,15 @@ fn render_of_every_raster_fixture_through_ply_matches_the_reference_image() {
         write_ply(&ply, &case.gaussians, PlyFormat::BinaryLittleEndian).unwrap();
         let cam = dir.path().join(format!("{}.json", case.name));
         let c = &case.camera;
-        write_camera(&cam, c.width, c.height, [c.fx, c.fy, c.cx, c.cy], c.cam_from_world, c.near, c.far);
+        write_camera(
+            &cam,
+            c.width,
+            c.height,
+            [c.fx, c.fy, c.cx, c.cy],
+            c.cam_from_world,
+            c.near,
+            c.far,
+        );
         let out = dir.path().join(format!("{}.png", case.name));
         let raw = dir.path().join(format!("{}.safetensors", case.name));
         let bg = case.settings.background;
@@ -53,17 +69,36 @@ fn render_of_every_raster_fixture_through_ply_matches_the_reference_image() {
             .arg(&out)
             .arg("--raw")
             .arg(&raw)
-            .args(["--mode", mode, "--background", &format!("{},{},{}", bg[0], bg[1], bg[2])])
+            .args([
+                "--mode",
+                mode,
+                "--background",
+                &format!("{},{},{}", bg[0], bg[1], bg[2]),
+            ])
             .output()
             .unwrap();
-        assert!(st.status.success(), "{}: {}", case.name, String::from_utf8_lossy(&st.stderr));
+        assert!(
+            st.status.success(),
+            "{}: {}",
+            case.name,
+            String::from_utf8_lossy(&st.stderr)
+        );
         let got = read_raw(&raw);
         for (k, tol) in [("rgb", 1e-5), ("alpha", 1e-5)] {
             let (d, _) = max_diff(&got[k].data, &case.arr(&format!("{k}_f64")).data, None);
-            assert!(d <= tol, "{}: {k} differs from the fixture by {d:.2e}", case.name);
+            assert!(
+                d <= tol,
+                "{}: {k} differs from the fixture by {d:.2e}",
+                case.name
+            );
         }
         let img = image::open(&out).unwrap().to_rgb8();
-        assert_eq!((img.width() as usize, img.height() as usize), (c.width, c.height), "{}: PNG size", case.name);
+        assert_eq!(
+            (img.width() as usize, img.height() as usize),
+            (c.width, c.height),
+            "{}: PNG size",
+            case.name
+        );
     }
 }
 
@@ -89,7 +124,11 @@ fn render_of_a_ply_written_by_plyfile_equals_the_library_on_its_decoded_arrays()
         m[2][3] = 6.0; // the scene sits around the origin; look at it from z = -6
         let cam_path = dir.path().join("cam.json");
         write_camera(&cam_path, 96, 72, [90.0, 90.0, 48.0, 36.0], m, 0.01, 1e10);
-        let (out, raw, depth) = (dir.path().join("o.png"), dir.path().join("o.safetensors"), dir.path().join("d.png"));
+        let (out, raw, depth) = (
+            dir.path().join("o.png"),
+            dir.path().join("o.safetensors"),
+            dir.path().join("d.png"),
+        );
         let st = nemosplat()
             .args(["render", "--scene"])
             .arg(&ply)
@@ -103,15 +142,27 @@ fn render_of_a_ply_written_by_plyfile_equals_the_library_on_its_decoded_arrays()
             .arg(&depth)
             .output()
             .unwrap();
-        assert!(st.status.success(), "{name}: {}", String::from_utf8_lossy(&st.stderr));
-        let cam = nemosplat_splat::CameraFile::read(&cam_path).unwrap().to_camera::<f32>();
+        assert!(
+            st.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let cam = nemosplat_splat::CameraFile::read(&cam_path)
+            .unwrap()
+            .to_camera::<f32>();
         let want = render(&g, &cam, &Default::default()).unwrap();
-        assert!(want.num_visible() > 20, "{name}: the test camera must see the scene");
+        assert!(
+            want.num_visible() > 20,
+            "{name}: the test camera must see the scene"
+        );
         let got = read_raw(&raw);
         assert_eq!(got["rgb"].f32(), want.rgb, "{name}: rgb");
         assert_eq!(got["depth"].f32(), want.depth, "{name}: depth");
         let d = image::open(&depth).unwrap();
-        assert!(matches!(d, image::DynamicImage::ImageLuma16(_)), "{name}: depth PNG must be 16-bit");
+        assert!(
+            matches!(d, image::DynamicImage::ImageLuma16(_)),
+            "{name}: depth PNG must be 16-bit"
+        );
     }
 }
 
@@ -139,7 +190,11 @@ fn bad_inputs_fail_with_the_file_named_and_write_nothing() {
     let missing = dir.path().join("missing.ply");
     let r = run(&missing, &cam);
     assert!(!r.status.success(), "missing scene must fail");
-    assert!(String::from_utf8_lossy(&r.stderr).contains("missing.ply"), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(
+        String::from_utf8_lossy(&r.stderr).contains("missing.ply"),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
     let bad = dir.path().join("bad.ply");
     std::fs::write(&bad, b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nend_header\n\x00\x00").unwrap();
     let r = run(&bad, &cam);
@@ -150,7 +205,17 @@ fn bad_inputs_fail_with_the_file_named_and_write_nothing() {
     std::fs::write(&bad_cam, br#"{"width": 32, "height": 24, "fx": -1, "fy": 30, "cx": 16, "cy": 12, "cam_from_world": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#).unwrap();
     let r = run(&ply, &bad_cam);
     let err = String::from_utf8_lossy(&r.stderr).into_owned();
-    assert!(!r.status.success() && err.contains("badcam.json") && err.contains("fx"), "{err}");
-    assert!(!out.exists(), "no output may be written when an input is bad");
-    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3, "only the three inputs: no output, no temporary file");
+    assert!(
+        !r.status.success() && err.contains("badcam.json") && err.contains("fx"),
+        "{err}"
+    );
+    assert!(
+        !out.exists(),
+        "no output may be written when an input is bad"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        3,
+        "only the three inputs: no output, no temporary file"
+    );
 }
