@@ -75,3 +75,13 @@ pub fn rss_high_water() -> Option<usize> {
     let kb: usize = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
 }
+
+/// mimalloc's `mi_option_purge_delay` (see `mimalloc.h`, `mi_option_e`).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed pages for a second before returning them to the kernel (mimalloc's default is
+/// 10 ms): repeated renders then reuse warm memory instead of paying a page fault per 4 KiB.
+pub fn keep_freed_pages() {
+    // SAFETY: sets a process-wide allocator option; valid at any time.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };
+}

@@ -32,6 +32,7 @@ enum Command {
 }
 
 fn main() {
+    alloc::keep_freed_pages();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("NEMOSPLAT_LOG")
