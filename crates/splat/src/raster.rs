@@ -234,43 +234,6 @@ pub(crate) fn decide<T: Real>(s: &Splat2d<T>, sigma: T, vis: T) -> Option<(T, bo
     Some((alpha, clamped))
 }
 
-/// Columns `[lo, hi)` of row `py` (clipped to `[x0, x1)`) where sigma can be at most `sigma_cut`,
-/// widened by one pixel on each side so that rounding can never drop a pixel that the plain
-/// per-pixel loop would composite. `None` when the row misses the ellipse.
-#[inline(always)]
-pub(crate) fn row_span<T: Real>(
-    s: &Splat2d<T>,
-    py: usize,
-    x0: usize,
-    x1: usize,
-) -> Option<(usize, usize)> {
-    let half = T::c(0.5);
-    let dy = s.my - (T::c(py as f64) + half);
-    // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - S) <= 0, with a > 0 (positive definite conic).
-    let qb = s.b * dy;
-    let qc = half * s.c * dy * dy - s.sigma_cut;
-    let disc = qb * qb - T::c(2.0) * s.a * qc;
-    if disc < T::zero() {
-        return None;
-    }
-    let sq = disc.sqrt();
-    let dx_lo = (-qb - sq) / s.a;
-    let dx_hi = (-qb + sq) / s.a;
-    // dx = mx - (j + 0.5)  =>  j in [mx - 0.5 - dx_hi, mx - 0.5 - dx_lo].
-    let lo_lim = s.x0.max(x0 as i32) as i64;
-    let hi_lim = s.x1.min(x1 as i32 - 1) as i64;
-    let clampf = |v: T| {
-        v.max(T::c(lo_lim as f64 - 2.0))
-            .min(T::c(hi_lim as f64 + 2.0))
-    };
-    let lo = (clampf(s.mx - half - dx_hi).ceil_i() - 1).max(lo_lim);
-    let hi = (clampf(s.mx - half - dx_lo).floor_i() + 1).min(hi_lim);
-    if lo > hi {
-        return None;
-    }
-    Some((lo as usize, hi as usize + 1))
-}
-
 /// Lanes of a pixel block: a tile row is processed in blocks of `LANES` adjacent pixels with
 /// fixed-trip-count, branch-free loops that the compiler vectorises. Lanes outside the splat's
 /// ellipse fail the sigma test by construction; lanes outside the image are masked.
@@ -315,24 +278,35 @@ fn tile_rect(
     (x0, (x0 + ts).min(w), y0, (y0 + ts).min(h))
 }
 
-/// Blocks of the tile row that intersect the splat's row span (ellipse), as block indices
-/// `[b0, b1)`. Used by the backward pass, whose per-lane work is heavy.
+/// Column spans of `LANES` consecutive rows `py0 + k` of one splat, computed together in a lane
+/// loop (the square roots and divisions of the exact ellipse span vectorise across rows).
+/// Returns inclusive `[lo, hi]` columns per row (clipped to the tile and the splat's box, widened by
+/// one pixel for rounding); `lo > hi` when the row misses the ellipse.
 #[inline(always)]
-fn row_blocks<T: Real>(s: &Splat2d<T>, py: usize, x0: usize, x1: usize) -> Option<(usize, usize)> {
-    let (lo, hi) = row_span(s, py, x0, x1)?;
-    Some(((lo - x0) / LANES, (hi - x0).div_ceil(LANES)))
-}
-
-/// Blocks of the tile row that intersect the splat's pixel box. Used by the forward pass, where a
-/// few extra lanes cost less than the square root and divisions of the exact span.
-#[inline(always)]
-fn box_blocks<T: Real>(s: &Splat2d<T>, x0: usize, x1: usize) -> Option<(usize, usize)> {
-    let lo = s.x0.max(x0 as i32) as usize;
-    let hi = ((s.x1 + 1).max(0) as usize).min(x1);
-    if lo >= hi {
-        return None;
+fn span_rows<T: Real>(s: &Splat2d<T>, py0: usize, x0: usize, x1: usize, ks: &[T; LANES]) -> ([i32; LANES], [i32; LANES]) {
+    let half = T::c(0.5);
+    let two = T::c(2.0);
+    let lo_lim = T::c(s.x0.max(x0 as i32) as f64);
+    let hi_lim = T::c(s.x1.min(x1 as i32 - 1) as f64);
+    let (clo, chi) = (lo_lim - two, hi_lim + two);
+    let base = T::c(py0 as f64) + half;
+    let mut lo = [0i32; LANES];
+    let mut hi = [0i32; LANES];
+    for k in 0..LANES {
+        let dy = s.my - (base + ks[k]);
+        let qb = s.b * dy;
+        let qc = half * s.c * dy * dy - s.sigma_cut;
+        let disc = qb * qb - two * s.a * qc;
+        let sq = disc.max(T::zero()).sqrt();
+        let dx_lo = (-qb - sq) / s.a;
+        let dx_hi = (-qb + sq) / s.a;
+        let l = ((s.mx - half - dx_hi).max(clo).min(chi).ceil() - T::one()).max(lo_lim);
+        let h = ((s.mx - half - dx_lo).max(clo).min(chi).floor() + T::one()).min(hi_lim);
+        let miss = disc < T::zero();
+        lo[k] = if miss { 1 } else { l.to_i32().unwrap_or(1) };
+        hi[k] = if miss { 0 } else { h.to_i32().unwrap_or(0) };
     }
-    Some(((lo - x0) / LANES, (hi - x0).div_ceil(LANES)))
+    (lo, hi)
 }
 
 /// `[0, 1, ..., LANES-1]` in `T`.
@@ -451,19 +425,25 @@ fn forward_tile<T: Real>(
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
         work.clear();
-        let Some((b0, b1)) = box_blocks(s, x0, x1) else {
-            continue;
-        };
-        for py in sy0..sy1 {
-            let dy = s.my - (T::c(py as f64) + half);
-            let cdd = s.c * dy * dy;
-            for blk in b0..b1 {
+        let mut py0 = sy0;
+        while py0 < sy1 {
+            let (lo, hi) = span_rows(s, py0, x0, x1, &ks);
+            for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
+                if lo[k] > hi[k] {
+                    continue;
+                }
+                let (b0, b1) = ((lo[k] as usize - x0) / LANES, (hi[k] as usize + 1 - x0).div_ceil(LANES));
+                let dy = s.my - (T::c(py as f64) + half);
+                let cdd = s.c * dy * dy;
+                for blk in b0..b1 {
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                if any_pass(s, &sig, &vis) {
-                    work.push(((py - y0) * bpr + blk, sig, vis));
+                    if any_pass(s, &sig, &vis) {
+                        work.push(((py - y0) * bpr + blk, sig, vis));
+                    }
                 }
             }
+            py0 += LANES;
         }
         for (bi, sig, vis) in &work {
             n_done += composite_block(s, sig, vis, li as u32 + 1, &mut blocks[*bi]) as usize;
@@ -617,6 +597,84 @@ struct LaneGrad<T> {
     mean: [[T; LANES]; 2],
 }
 
+/// One splat's reverse step over one block (gsplat's backward loop body per lane). A function
+/// of its own so that its `&mut` arguments carry no-alias information into the lane loops,
+/// which then vectorise.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_block<T: Real>(
+    s: &Splat2d<T>,
+    li: u32,
+    dy: T,
+    dx: &[T; LANES],
+    sig: &[T; LANES],
+    vis: &[T; LANES],
+    o: &mut BwdBlock<T>,
+    lg: &mut LaneGrad<T>,
+) {
+    let zero = T::zero();
+    let one = T::one();
+    let half = T::c(0.5);
+    let amax = T::c(ALPHA_MAX);
+    let thr = T::c(ALPHA_THRESHOLD);
+    let feat = [s.col[0], s.col[1], s.col[2], s.z];
+    // Written as short single-purpose lane loops so each one vectorises.
+    let mut a = [zero; LANES];
+    let mut gate = [zero; LANES];
+    for k in 0..LANES {
+        let sg = sig[k];
+        let raw = s.opac * vis[k];
+        let clamped = raw > amax;
+        let alpha = if clamped { amax } else { raw };
+        let ok = (li < o.last[k])
+            & (sg >= zero)
+            & (sg <= s.sigma_cut)
+            & (alpha >= thr);
+        // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
+        a[k] = if ok { alpha } else { zero };
+        gate[k] = if ok & !clamped { one } else { zero };
+    }
+    let mut ra = [zero; LANES];
+    let mut fac = [zero; LANES];
+    let mut t_i = [zero; LANES];
+    let mut v_al = [zero; LANES];
+    for k in 0..LANES {
+        ra[k] = one / (one - a[k]);
+        t_i[k] = o.t[k] * ra[k];
+        o.t[k] = t_i[k];
+        fac[k] = a[k] * t_i[k];
+        v_al[k] = o.bg_term[k] * ra[k];
+    }
+    for c in 0..4 {
+        let f = feat[c];
+        let (vc, bc, gc) = (&o.v[c], &mut o.buf[c], &mut lg.col[c]);
+        for k in 0..LANES {
+            gc[k] = gc[k] + fac[k] * vc[k];
+            v_al[k] = v_al[k] + (f * t_i[k] - bc[k] * ra[k]) * vc[k];
+            bc[k] = bc[k] + f * fac[k];
+        }
+    }
+    let mut v_sigma = [zero; LANES];
+    for k in 0..LANES {
+        let va = v_al[k] * gate[k];
+        lg.opac[k] = lg.opac[k] + vis[k] * va;
+        v_sigma[k] = -s.opac * vis[k] * va;
+    }
+    let [c0, c1, c2] = &mut lg.conic;
+    for k in 0..LANES {
+        let d = dx[k];
+        c0[k] = c0[k] + half * d * d * v_sigma[k];
+        c1[k] = c1[k] + d * dy * v_sigma[k];
+        c2[k] = c2[k] + half * dy * dy * v_sigma[k];
+    }
+    let [m0, m1] = &mut lg.mean;
+    for k in 0..LANES {
+        let d = dx[k];
+        m0[k] = m0[k] + (s.a * d + s.b * dy) * v_sigma[k];
+        m1[k] = m1[k] + (s.b * d + s.c * dy) * v_sigma[k];
+    }
+}
+
 /// Backward pass of one tile (inlined into each instruction-set variant, see `simd`).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -662,10 +720,7 @@ fn backward_tile<T: Real>(
                     - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
         }
     }
-    let one = T::one();
     let half = T::c(0.5);
-    let amax = T::c(ALPHA_MAX);
-    let thr = T::c(ALPHA_THRESHOLD);
     let ks = lane_offsets::<T>();
     #[allow(clippy::type_complexity)]
     let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> =
@@ -680,82 +735,31 @@ fn backward_tile<T: Real>(
             conic: [[zero; LANES]; 3],
             mean: [[zero; LANES]; 2],
         };
-        let feat = [s.col[0], s.col[1], s.col[2], s.z];
         // Evaluate every block of the splat first (independent work), then sweep them.
         work.clear();
-        for py in sy0..sy1 {
-            let Some((b0, b1)) = row_blocks(s, py, x0, x1) else {
-                continue;
-            };
-            let dy = s.my - (T::c(py as f64) + half);
-            let cdd = s.c * dy * dy;
-            for blk in b0..b1 {
-                let base = T::c((x0 + blk * LANES) as f64) + half;
-                let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                if any_pass(s, &sig, &vis) {
-                    work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+        let mut py0 = sy0;
+        while py0 < sy1 {
+            let (lo, hi) = span_rows(s, py0, x0, x1, &ks);
+            for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
+                if lo[k] > hi[k] {
+                    continue;
+                }
+                let (b0, b1) = ((lo[k] as usize - x0) / LANES, (hi[k] as usize + 1 - x0).div_ceil(LANES));
+                let dy = s.my - (T::c(py as f64) + half);
+                let cdd = s.c * dy * dy;
+                for blk in b0..b1 {
+                    let base = T::c((x0 + blk * LANES) as f64) + half;
+                    let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                    if any_pass(s, &sig, &vis) {
+                        work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+                    }
                 }
             }
+            py0 += LANES;
         }
         {
             for (bi, dy, dx, sig, vis) in &work {
-                let dy = *dy;
-                let o = &mut blocks[*bi];
-                // Written as short single-purpose lane loops so each one vectorises.
-                let mut a = [zero; LANES];
-                let mut gate = [zero; LANES];
-                for k in 0..LANES {
-                    let sg = sig[k];
-                    let raw = s.opac * vis[k];
-                    let clamped = raw > amax;
-                    let alpha = if clamped { amax } else { raw };
-                    let ok = ((li as u32) < o.last[k])
-                        & (sg >= zero)
-                        & (sg <= s.sigma_cut)
-                        & (alpha >= thr);
-                    // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
-                    a[k] = if ok { alpha } else { zero };
-                    gate[k] = if ok & !clamped { one } else { zero };
-                }
-                let mut ra = [zero; LANES];
-                let mut fac = [zero; LANES];
-                let mut t_i = [zero; LANES];
-                let mut v_al = [zero; LANES];
-                for k in 0..LANES {
-                    ra[k] = one / (one - a[k]);
-                    t_i[k] = o.t[k] * ra[k];
-                    o.t[k] = t_i[k];
-                    fac[k] = a[k] * t_i[k];
-                    v_al[k] = o.bg_term[k] * ra[k];
-                }
-                for c in 0..4 {
-                    let f = feat[c];
-                    let (vc, bc, gc) = (&o.v[c], &mut o.buf[c], &mut lg.col[c]);
-                    for k in 0..LANES {
-                        gc[k] = gc[k] + fac[k] * vc[k];
-                        v_al[k] = v_al[k] + (f * t_i[k] - bc[k] * ra[k]) * vc[k];
-                        bc[k] = bc[k] + f * fac[k];
-                    }
-                }
-                let mut v_sigma = [zero; LANES];
-                for k in 0..LANES {
-                    let va = v_al[k] * gate[k];
-                    lg.opac[k] = lg.opac[k] + vis[k] * va;
-                    v_sigma[k] = -s.opac * vis[k] * va;
-                }
-                let [c0, c1, c2] = &mut lg.conic;
-                for k in 0..LANES {
-                    let d = dx[k];
-                    c0[k] = c0[k] + half * d * d * v_sigma[k];
-                    c1[k] = c1[k] + d * dy * v_sigma[k];
-                    c2[k] = c2[k] + half * dy * dy * v_sigma[k];
-                }
-                let [m0, m1] = &mut lg.mean;
-                for k in 0..LANES {
-                    let d = dx[k];
-                    m0[k] = m0[k] + (s.a * d + s.b * dy) * v_sigma[k];
-                    m1[k] = m1[k] + (s.b * d + s.c * dy) * v_sigma[k];
-                }
+                backward_block(s, li as u32, *dy, dx, sig, vis, &mut blocks[*bi], &mut lg);
             }
         }
         let sum = |v: &[T; LANES]| v.iter().fold(zero, |a, &b| a + b);
