@@ -247,10 +247,12 @@ struct FwdBlock<T> {
     b: [T; LANES],
     d: [T; LANES],
     t: [T; LANES],
+    /// 1 once the lane stopped (lanes outside the image start stopped).
     done: [u32; LANES],
     n_contrib: [u32; LANES],
     last: [u32; LANES],
-    valid: [u32; LANES],
+    /// Lanes not yet stopped: a block with none left is skipped before any evaluation.
+    n_live: u32,
 }
 
 /// Per-pixel results of the forward pass, `[H, W]` row-major.
@@ -303,8 +305,8 @@ fn span_rows<T: Real>(s: &Splat2d<T>, py0: usize, x0: usize, x1: usize, ks: &[T;
         let l = ((s.mx - half - dx_hi).max(clo).min(chi).ceil() - T::one()).max(lo_lim);
         let h = ((s.mx - half - dx_lo).max(clo).min(chi).floor() + T::one()).min(hi_lim);
         let miss = disc < T::zero();
-        lo[k] = if miss { 1 } else { l.to_i32().unwrap_or(1) };
-        hi[k] = if miss { 0 } else { h.to_i32().unwrap_or(0) };
+        lo[k] = if miss { 1 } else { l.to_i32_sat() };
+        hi[k] = if miss { 0 } else { h.to_i32_sat() };
     }
     (lo, hi)
 }
@@ -369,8 +371,7 @@ fn composite_block<T: Real>(
         let sg = sig[k];
         let raw = s.opac * vis[k];
         let alpha = if raw > amax { amax } else { raw };
-        let ok = (o.valid[k] != 0)
-            & (o.done[k] == 0)
+        let ok = (o.done[k] == 0)
             & (sg >= zero)
             & (sg <= s.sigma_cut)
             & (alpha >= thr);
@@ -389,6 +390,7 @@ fn composite_block<T: Real>(
         o.n_contrib[k] += contrib as u32;
         o.last[k] = if contrib { li1 } else { o.last[k] };
     }
+    o.n_live -= stops;
     stops
 }
 
@@ -408,10 +410,10 @@ fn forward_tile<T: Real>(
             b: [T::zero(); LANES],
             d: [T::zero(); LANES],
             t: [T::one(); LANES],
-            done: [0; LANES],
+            done: std::array::from_fn(|k| ((i % bpr) * LANES + k >= tw) as u32),
             n_contrib: [0; LANES],
             last: [0; LANES],
-            valid: std::array::from_fn(|k| ((i % bpr) * LANES + k < tw) as u32),
+            n_live: (0..LANES).filter(|k| (i % bpr) * LANES + k < tw).count() as u32,
         })
         .collect();
     let n_px = tw * th;
@@ -436,10 +438,14 @@ fn forward_tile<T: Real>(
                 let dy = s.my - (T::c(py as f64) + half);
                 let cdd = s.c * dy * dy;
                 for blk in b0..b1 {
-                let base = T::c((x0 + blk * LANES) as f64) + half;
-                let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                    let bi = (py - y0) * bpr + blk;
+                    if blocks[bi].n_live == 0 {
+                        continue;
+                    }
+                    let base = T::c((x0 + blk * LANES) as f64) + half;
+                    let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
                     if any_pass(s, &sig, &vis) {
-                        work.push(((py - y0) * bpr + blk, sig, vis));
+                        work.push((bi, sig, vis));
                     }
                 }
             }
@@ -586,6 +592,8 @@ struct BwdBlock<T> {
     /// T_final * (v_alpha - background . v_rgb).
     bg_term: [T; LANES],
     last: [u32; LANES],
+    /// Largest `last` of the block: splats at or beyond it touch none of its lanes.
+    max_last: u32,
 }
 
 /// Per-lane accumulators of one splat's screen-space gradient.
@@ -700,6 +708,7 @@ fn backward_tile<T: Real>(
             v: [[zero; LANES]; 4],
             bg_term: [zero; LANES],
             last: [0; LANES],
+            max_last: 0,
         };
         th * bpr
     ];
@@ -712,6 +721,7 @@ fn backward_tile<T: Real>(
             o.t[k] = fwd.t_final[g];
             o.last[k] = fwd.last[g];
             max_last = max_last.max(fwd.last[g]);
+            o.max_last = o.max_last.max(fwd.last[g]);
             for c in 0..4 {
                 o.v[c][k] = vc[c];
             }
@@ -748,10 +758,14 @@ fn backward_tile<T: Real>(
                 let dy = s.my - (T::c(py as f64) + half);
                 let cdd = s.c * dy * dy;
                 for blk in b0..b1 {
+                    let bi = (py - y0) * bpr + blk;
+                    if li as u32 >= blocks[bi].max_last {
+                        continue;
+                    }
                     let base = T::c((x0 + blk * LANES) as f64) + half;
                     let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
                     if any_pass(s, &sig, &vis) {
-                        work.push(((py - y0) * bpr + blk, dy, dx, sig, vis));
+                        work.push((bi, dy, dx, sig, vis));
                     }
                 }
             }

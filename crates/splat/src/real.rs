@@ -14,6 +14,8 @@ pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std:
     /// the correctly rounded value, see the tests) so the hot loops need no libm call, whose
     /// caller-saved register spills cost more than the arithmetic; for `f64` the standard `exp`.
     fn kexp(self) -> Self;
+    /// Saturating conversion to `i32` (Rust's `as`), which vectorises, unlike `to_i32()`.
+    fn to_i32_sat(self) -> i32;
     /// `floor` as an integer, for values already clamped to a small range.
     #[inline(always)]
     fn floor_i(self) -> i64 {
@@ -77,6 +79,10 @@ impl Real for f32 {
     fn kexp(self) -> Self {
         exp_f32(self)
     }
+    #[inline(always)]
+    fn to_i32_sat(self) -> i32 {
+        self as i32
+    }
 }
 
 impl Real for f64 {
@@ -91,6 +97,10 @@ impl Real for f64 {
     #[inline(always)]
     fn kexp(self) -> Self {
         self.exp()
+    }
+    #[inline(always)]
+    fn to_i32_sat(self) -> i32 {
+        self as i32
     }
 }
 
