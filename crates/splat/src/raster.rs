@@ -285,7 +285,13 @@ fn tile_rect(
 /// Returns inclusive `[lo, hi]` columns per row (clipped to the tile and the splat's box, widened by
 /// one pixel for rounding); `lo > hi` when the row misses the ellipse.
 #[inline(always)]
-fn span_rows<T: Real>(s: &Splat2d<T>, py0: usize, x0: usize, x1: usize, ks: &[T; LANES]) -> ([i32; LANES], [i32; LANES]) {
+fn span_rows<T: Real>(
+    s: &Splat2d<T>,
+    py0: usize,
+    x0: usize,
+    x1: usize,
+    ks: &[T; LANES],
+) -> ([i32; LANES], [i32; LANES]) {
     let half = T::c(0.5);
     let two = T::c(2.0);
     let lo_lim = T::c(s.x0.max(x0 as i32) as f64);
@@ -309,6 +315,37 @@ fn span_rows<T: Real>(s: &Splat2d<T>, py0: usize, x0: usize, x1: usize, ks: &[T;
         hi[k] = if miss { 0 } else { h.to_i32_sat() };
     }
     (lo, hi)
+}
+
+/// Calls `f(py, blk, dy, c*dy*dy)` for every block of the tile (columns `[x0, x1)`) that the
+/// splat's ellipse touches in rows `[sy0, sy1)`, rows in order.
+#[inline(always)]
+fn for_each_block<T: Real>(
+    s: &Splat2d<T>,
+    (x0, x1, sy0, sy1): (usize, usize, usize, usize),
+    ks: &[T; LANES],
+    mut f: impl FnMut(usize, usize, T, T),
+) {
+    let half = T::c(0.5);
+    let mut py0 = sy0;
+    while py0 < sy1 {
+        let (lo, hi) = span_rows(s, py0, x0, x1, ks);
+        for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
+            if lo[k] > hi[k] {
+                continue;
+            }
+            let (b0, b1) = (
+                (lo[k] as usize - x0) / LANES,
+                (hi[k] as usize + 1 - x0).div_ceil(LANES),
+            );
+            let dy = s.my - (T::c(py as f64) + half);
+            let cdd = s.c * dy * dy;
+            for blk in b0..b1 {
+                f(py, blk, dy, cdd);
+            }
+        }
+        py0 += LANES;
+    }
 }
 
 /// `[0, 1, ..., LANES-1]` in `T`.
@@ -371,10 +408,7 @@ fn composite_block<T: Real>(
         let sg = sig[k];
         let raw = s.opac * vis[k];
         let alpha = if raw > amax { amax } else { raw };
-        let ok = (o.done[k] == 0)
-            & (sg >= zero)
-            & (sg <= s.sigma_cut)
-            & (alpha >= thr);
+        let ok = (o.done[k] == 0) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
         let t0 = o.t[k];
         let next_t = t0 * (T::one() - alpha);
         let stop = ok & (next_t <= t_stop);
@@ -427,30 +461,17 @@ fn forward_tile<T: Real>(
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
         work.clear();
-        let mut py0 = sy0;
-        while py0 < sy1 {
-            let (lo, hi) = span_rows(s, py0, x0, x1, &ks);
-            for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
-                if lo[k] > hi[k] {
-                    continue;
-                }
-                let (b0, b1) = ((lo[k] as usize - x0) / LANES, (hi[k] as usize + 1 - x0).div_ceil(LANES));
-                let dy = s.my - (T::c(py as f64) + half);
-                let cdd = s.c * dy * dy;
-                for blk in b0..b1 {
-                    let bi = (py - y0) * bpr + blk;
-                    if blocks[bi].n_live == 0 {
-                        continue;
-                    }
-                    let base = T::c((x0 + blk * LANES) as f64) + half;
-                    let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                    if any_pass(s, &sig, &vis) {
-                        work.push((bi, sig, vis));
-                    }
-                }
+        for_each_block(s, (x0, x1, sy0, sy1), &ks, |py, blk, dy, cdd| {
+            let bi = (py - y0) * bpr + blk;
+            if blocks[bi].n_live == 0 {
+                return;
             }
-            py0 += LANES;
-        }
+            let base = T::c((x0 + blk * LANES) as f64) + half;
+            let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+            if any_pass(s, &sig, &vis) {
+                work.push((bi, sig, vis));
+            }
+        });
         for (bi, sig, vis) in &work {
             n_done += composite_block(s, sig, vis, li as u32 + 1, &mut blocks[*bi]) as usize;
         }
@@ -634,10 +655,7 @@ fn backward_block<T: Real>(
         let raw = s.opac * vis[k];
         let clamped = raw > amax;
         let alpha = if clamped { amax } else { raw };
-        let ok = (li < o.last[k])
-            & (sg >= zero)
-            & (sg <= s.sigma_cut)
-            & (alpha >= thr);
+        let ok = (li < o.last[k]) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
         // Skipped lanes use alpha = 0: ra = 1 and every increment is zero.
         a[k] = if ok { alpha } else { zero };
         gate[k] = if ok & !clamped { one } else { zero };
@@ -747,30 +765,17 @@ fn backward_tile<T: Real>(
         };
         // Evaluate every block of the splat first (independent work), then sweep them.
         work.clear();
-        let mut py0 = sy0;
-        while py0 < sy1 {
-            let (lo, hi) = span_rows(s, py0, x0, x1, &ks);
-            for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
-                if lo[k] > hi[k] {
-                    continue;
-                }
-                let (b0, b1) = ((lo[k] as usize - x0) / LANES, (hi[k] as usize + 1 - x0).div_ceil(LANES));
-                let dy = s.my - (T::c(py as f64) + half);
-                let cdd = s.c * dy * dy;
-                for blk in b0..b1 {
-                    let bi = (py - y0) * bpr + blk;
-                    if li as u32 >= blocks[bi].max_last {
-                        continue;
-                    }
-                    let base = T::c((x0 + blk * LANES) as f64) + half;
-                    let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                    if any_pass(s, &sig, &vis) {
-                        work.push((bi, dy, dx, sig, vis));
-                    }
-                }
+        for_each_block(s, (x0, x1, sy0, sy1), &ks, |py, blk, dy, cdd| {
+            let bi = (py - y0) * bpr + blk;
+            if li as u32 >= blocks[bi].max_last {
+                return;
             }
-            py0 += LANES;
-        }
+            let base = T::c((x0 + blk * LANES) as f64) + half;
+            let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+            if any_pass(s, &sig, &vis) {
+                work.push((bi, dy, dx, sig, vis));
+            }
+        });
         {
             for (bi, dy, dx, sig, vis) in &work {
                 backward_block(s, li as u32, *dy, dx, sig, vis, &mut blocks[*bi], &mut lg);

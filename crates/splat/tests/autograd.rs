@@ -38,6 +38,25 @@ fn vars(g: &Gaussians<f32>, cam: &Camera<f32>, bg: [f32; 3]) -> Vars {
     }
 }
 
+fn run(
+    v: &Vars,
+    cam: &Camera<f32>,
+    s: &RenderSettings<f32>,
+) -> nemosplat_splat::autograd::RenderedTensors {
+    rasterize(
+        v.means.as_tensor(),
+        v.quats.as_tensor(),
+        v.log_scales.as_tensor(),
+        v.opac.as_tensor(),
+        v.sh.as_tensor(),
+        v.bg.as_tensor(),
+        v.pose.as_tensor(),
+        &Intrinsics::of(cam),
+        s,
+    )
+    .expect("rasterize")
+}
+
 fn to_vec(t: &Tensor) -> Vec<f32> {
     t.flatten_all().expect("flat").to_vec1().expect("vec")
 }
@@ -51,18 +70,7 @@ fn candle_gradients_equal_the_direct_backward() {
         ..Default::default()
     };
     let v = vars(&g, &cam, s.background);
-    let out = rasterize(
-        v.means.as_tensor(),
-        v.quats.as_tensor(),
-        v.log_scales.as_tensor(),
-        v.opac.as_tensor(),
-        v.sh.as_tensor(),
-        v.bg.as_tensor(),
-        v.pose.as_tensor(),
-        &Intrinsics::of(&cam),
-        &s,
-    )
-    .expect("rasterize");
+    let out = run(&v, &cam, &s);
     let n = 64 * 48;
     let cr = cotangents::<f32>(1, 3 * n);
     let ca = cotangents::<f32>(2, n);
@@ -166,18 +174,7 @@ fn fitting_gaussians_to_a_target_lowers_the_loss_a_hundredfold() {
     let mut first = None;
     let mut last = 0.0;
     for _ in 0..150 {
-        let out = rasterize(
-            v.means.as_tensor(),
-            v.quats.as_tensor(),
-            v.log_scales.as_tensor(),
-            v.opac.as_tensor(),
-            v.sh.as_tensor(),
-            v.bg.as_tensor(),
-            v.pose.as_tensor(),
-            &Intrinsics::of(&cam),
-            &s,
-        )
-        .expect("rasterize");
+        let out = run(&v, &cam, &s);
         let loss = out
             .rgb
             .sub(&target_rgb)

@@ -19,23 +19,28 @@ fn settings(mode: RasterizeMode) -> RenderSettings<f32> {
     }
 }
 
+/// Fixed cotangents (rgb, alpha, depth) for an image of `n` pixels.
+fn cots(n: usize) -> [Vec<f32>; 3] {
+    [cotangents(5, 3 * n), cotangents(6, n), cotangents(7, n)]
+}
+
+fn as_cot(c: &[Vec<f32>; 3]) -> Cotangents<'_, f32> {
+    Cotangents {
+        rgb: Some(&c[0]),
+        alpha: Some(&c[1]),
+        depth: Some(&c[2]),
+        depth_expected: None,
+    }
+}
+
 fn fwd_bwd(
     g: &Gaussians<f32>,
     cam: &Camera<f32>,
     s: &RenderSettings<f32>,
 ) -> (Render<f32>, Gradients<f32>) {
     let r = render(g, cam, s).expect("render");
-    let n = cam.width * cam.height;
-    let cr = cotangents::<f32>(5, 3 * n);
-    let ca = cotangents::<f32>(6, n);
-    let cd = cotangents::<f32>(7, n);
-    let cot = Cotangents {
-        rgb: Some(&cr),
-        alpha: Some(&ca),
-        depth: Some(&cd),
-        depth_expected: None,
-    };
-    let gr = render_backward(g, cam, s, &r, &cot).expect("backward");
+    let c = cots(cam.width * cam.height);
+    let gr = render_backward(g, cam, s, &r, &as_cot(&c)).expect("backward");
     (r, gr)
 }
 
@@ -233,17 +238,9 @@ fn tile_rasterizer_matches_the_reference() {
                 );
             }
         }
-        let n = cam.width * cam.height;
-        let cr = cotangents::<f32>(5, 3 * n);
-        let ca = cotangents::<f32>(6, n);
-        let cd = cotangents::<f32>(7, n);
-        let cot = Cotangents {
-            rgb: Some(&cr),
-            alpha: Some(&ca),
-            depth: Some(&cd),
-            depth_expected: None,
-        };
-        let gref = render_reference_backward(&g, &cam, &s, &r, &cot).expect("reference backward");
+        let c = cots(cam.width * cam.height);
+        let gref =
+            render_reference_backward(&g, &cam, &s, &r, &as_cot(&c)).expect("reference backward");
         for (name, a, b) in [
             ("means", &gr.means, &gref.means),
             ("quats", &gr.quats_wxyz, &gref.quats_wxyz),
