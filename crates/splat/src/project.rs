@@ -6,7 +6,7 @@ use crate::camera::Camera;
 use crate::error::{Result, SplatError};
 use crate::gaussians::{sigmoid, Gaussians};
 use crate::real::{invert4, matmul3, matvec3, transpose3, Mat3, Mat4, Real};
-use crate::sh::{normalize3, sh_to_color, sh_to_color_backward};
+use crate::sh::{sh_to_color, sh_to_color_backward};
 use serde::{Deserialize, Serialize};
 
 /// How opacity is treated for small footprints (gsplat `rasterize_mode`).
@@ -444,7 +444,7 @@ pub(crate) fn backward_one<T: Real>(
     if !f.proj.visible() {
         return cg;
     }
-    let [x, y, z] = f.mean_c;
+    let z = f.mean_c[2];
     let mu = [g.means[3 * i], g.means[3 * i + 1], g.means[3 * i + 2]];
     let mut g_mu = [zero; 3];
 
@@ -546,7 +546,6 @@ pub(crate) fn backward_one<T: Real>(
     } else {
         g_y = g_y + g_ty;
     }
-    let _ = (x, y);
 
     // μc = R μ + t, Σc = R Σ Rᵀ.
     let g_mc = [g_x, g_y, g_z];
@@ -670,14 +669,4 @@ pub fn xi_left_from_viewmat_grad<T: Real>(view: &Mat4<T>, g: &Mat4<T>) -> [T; 6]
         m[0][2] - m[2][0],
         m[1][0] - m[0][1],
     ]
-}
-
-/// Unit direction helper re-exported for callers that need the SH view direction.
-pub fn view_dir<T: Real>(mean: [T; 3], campos: [T; 3]) -> [T; 3] {
-    normalize3([
-        mean[0] - campos[0],
-        mean[1] - campos[1],
-        mean[2] - campos[2],
-    ])
-    .0
 }

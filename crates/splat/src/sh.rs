@@ -14,19 +14,6 @@ pub trait Arith: Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = S
     fn k(c: f64) -> Self;
 }
 
-impl Arith for f32 {
-    #[inline(always)]
-    fn k(c: f64) -> Self {
-        c as f32
-    }
-}
-impl Arith for f64 {
-    #[inline(always)]
-    fn k(c: f64) -> Self {
-        c
-    }
-}
-
 /// A value with its gradient with respect to three inputs (forward-mode AD).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Dual3<T> {
@@ -171,8 +158,7 @@ pub fn sh_to_color<T: Real>(degree: usize, sh: &[T], dir_unnorm: [T; 3]) -> ([T;
 
 #[inline(always)]
 fn eval_real<T: Real>(degree: usize, d: [T; 3], out: &mut [T; 25]) {
-    // Evaluate with f64-style generic code: map through Dual3 with zero derivatives would be slower,
-    // so use a thin wrapper type implementing Arith for any Real.
+    // A thin wrapper gives any Real the Arith interface (plain values, no derivatives).
     let mut tmp = [W(T::zero()); 25];
     eval_bases(degree, W(d[0]), W(d[1]), W(d[2]), &mut tmp);
     for i in 0..25 {
