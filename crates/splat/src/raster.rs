@@ -461,17 +461,23 @@ fn forward_tile<T: Real>(
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
         work.clear();
-        for_each_block(s, (x0, x1, sy0, sy1), &ks, |py, blk, dy, cdd| {
-            let bi = (py - y0) * bpr + blk;
-            if blocks[bi].n_live == 0 {
-                return;
-            }
-            let base = T::c((x0 + blk * LANES) as f64) + half;
-            let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-            if any_pass(s, &sig, &vis) {
-                work.push((bi, sig, vis));
-            }
-        });
+        for_each_block(
+            s,
+            (x0, x1, sy0, sy1),
+            &ks,
+            #[inline(always)]
+            |py, blk, dy, cdd| {
+                let bi = (py - y0) * bpr + blk;
+                if blocks[bi].n_live == 0 {
+                    return;
+                }
+                let base = T::c((x0 + blk * LANES) as f64) + half;
+                let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                if any_pass(s, &sig, &vis) {
+                    work.push((bi, sig, vis));
+                }
+            },
+        );
         for (bi, sig, vis) in &work {
             n_done += composite_block(s, sig, vis, li as u32 + 1, &mut blocks[*bi]) as usize;
         }
@@ -765,17 +771,23 @@ fn backward_tile<T: Real>(
         };
         // Evaluate every block of the splat first (independent work), then sweep them.
         work.clear();
-        for_each_block(s, (x0, x1, sy0, sy1), &ks, |py, blk, dy, cdd| {
-            let bi = (py - y0) * bpr + blk;
-            if li as u32 >= blocks[bi].max_last {
-                return;
-            }
-            let base = T::c((x0 + blk * LANES) as f64) + half;
-            let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-            if any_pass(s, &sig, &vis) {
-                work.push((bi, dy, dx, sig, vis));
-            }
-        });
+        for_each_block(
+            s,
+            (x0, x1, sy0, sy1),
+            &ks,
+            #[inline(always)]
+            |py, blk, dy, cdd| {
+                let bi = (py - y0) * bpr + blk;
+                if li as u32 >= blocks[bi].max_last {
+                    return;
+                }
+                let base = T::c((x0 + blk * LANES) as f64) + half;
+                let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                if any_pass(s, &sig, &vis) {
+                    work.push((bi, dy, dx, sig, vis));
+                }
+            },
+        );
         {
             for (bi, dy, dx, sig, vis) in &work {
                 backward_block(s, li as u32, *dy, dx, sig, vis, &mut blocks[*bi], &mut lg);
