@@ -282,7 +282,7 @@ fn tile_rect(
 
 /// Column spans of `LANES` consecutive rows `py0 + k` of one splat, computed together in a lane
 /// loop (the square roots and divisions of the exact ellipse span vectorise across rows).
-/// Returns inclusive `[lo, hi]` columns per row (clipped to the tile and the splat's box, widened by
+/// Returns inclusive `[lo, hi]` columns per row (as integer-valued floats) (clipped to the tile and the splat's box, widened by
 /// one pixel for rounding); `lo > hi` when the row misses the ellipse.
 #[inline(always)]
 fn span_rows<T: Real>(
@@ -291,28 +291,35 @@ fn span_rows<T: Real>(
     x0: usize,
     x1: usize,
     ks: &[T; LANES],
-) -> ([i32; LANES], [i32; LANES]) {
+) -> ([T; LANES], [T; LANES]) {
     let half = T::c(0.5);
     let two = T::c(2.0);
     let lo_lim = T::c(s.x0.max(x0 as i32) as f64);
     let hi_lim = T::c(s.x1.min(x1 as i32 - 1) as f64);
     let (clo, chi) = (lo_lim - two, hi_lim + two);
     let base = T::c(py0 as f64) + half;
-    let mut lo = [0i32; LANES];
-    let mut hi = [0i32; LANES];
+    // Float selects only (no float-to-int casts), so the loop vectorises.
+    let mut lo = [T::zero(); LANES];
+    let mut hi = [T::zero(); LANES];
     for k in 0..LANES {
         let dy = s.my - (base + ks[k]);
         let qb = s.b * dy;
         let qc = half * s.c * dy * dy - s.sigma_cut;
         let disc = qb * qb - two * s.a * qc;
-        let sq = disc.max(T::zero()).sqrt();
+        let sq = (if disc > T::zero() { disc } else { T::zero() }).sqrt();
         let dx_lo = (-qb - sq) / s.a;
         let dx_hi = (-qb + sq) / s.a;
-        let l = ((s.mx - half - dx_hi).max(clo).min(chi).ceil() - T::one()).max(lo_lim);
-        let h = ((s.mx - half - dx_lo).max(clo).min(chi).floor() + T::one()).min(hi_lim);
+        let l = s.mx - half - dx_hi;
+        let l = if l < clo { clo } else if l > chi { chi } else { l };
+        let l = l.ceil() - T::one();
+        let l = if l < lo_lim { lo_lim } else { l };
+        let h = s.mx - half - dx_lo;
+        let h = if h < clo { clo } else if h > chi { chi } else { h };
+        let h = h.floor() + T::one();
+        let h = if h > hi_lim { hi_lim } else { h };
         let miss = disc < T::zero();
-        lo[k] = if miss { 1 } else { l.to_i32_sat() };
-        hi[k] = if miss { 0 } else { h.to_i32_sat() };
+        lo[k] = if miss { T::one() } else { l };
+        hi[k] = if miss { T::zero() } else { h };
     }
     (lo, hi)
 }
@@ -334,10 +341,9 @@ fn for_each_block<T: Real>(
             if lo[k] > hi[k] {
                 continue;
             }
-            let (b0, b1) = (
-                (lo[k] as usize - x0) / LANES,
-                (hi[k] as usize + 1 - x0).div_ceil(LANES),
-            );
+            // Both are small non-negative integers here (clamped to the tile in span_rows).
+            let (lo, hi) = (lo[k].to_i32_sat() as usize, hi[k].to_i32_sat() as usize);
+            let (b0, b1) = ((lo - x0) / LANES, (hi + 1 - x0).div_ceil(LANES));
             let dy = s.my - (T::c(py as f64) + half);
             let cdd = s.c * dy * dy;
             for blk in b0..b1 {
