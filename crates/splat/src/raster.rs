@@ -310,11 +310,23 @@ fn span_rows<T: Real>(
         let dx_lo = (-qb - sq) / s.a;
         let dx_hi = (-qb + sq) / s.a;
         let l = s.mx - half - dx_hi;
-        let l = if l < clo { clo } else if l > chi { chi } else { l };
+        let l = if l < clo {
+            clo
+        } else if l > chi {
+            chi
+        } else {
+            l
+        };
         let l = l.ceil() - T::one();
         let l = if l < lo_lim { lo_lim } else { l };
         let h = s.mx - half - dx_lo;
-        let h = if h < clo { clo } else if h > chi { chi } else { h };
+        let h = if h < clo {
+            clo
+        } else if h > chi {
+            chi
+        } else {
+            h
+        };
         let h = h.floor() + T::one();
         let h = if h > hi_lim { hi_lim } else { h };
         let miss = disc < T::zero();
