@@ -472,13 +472,9 @@ fn forward_tile<T: Real>(
     let mut n_done = 0usize;
     let ks = lane_offsets::<T>();
     let half = T::c(0.5);
-    // Per splat: first evaluate sigma and exp(-sigma) for every block it touches (independent
-    // work that pipelines well), then composite them (a short chain per block).
-    let mut work: Vec<(usize, [T; LANES], [T; LANES])> = Vec::with_capacity(th * bpr);
     for (li, s) in seg.iter().enumerate() {
         let sy0 = (s.y0 as usize).max(y0);
         let sy1 = ((s.y1 + 1) as usize).min(y1);
-        work.clear();
         for_each_block(
             s,
             (x0, x1, sy0, sy1),
@@ -491,14 +487,9 @@ fn forward_tile<T: Real>(
                 }
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                if any_pass(s, &sig, &vis) {
-                    work.push((bi, sig, vis));
-                }
+                n_done += composite_block(s, &sig, &vis, li as u32 + 1, &mut blocks[bi]) as usize;
             },
         );
-        for (bi, sig, vis) in &work {
-            n_done += composite_block(s, sig, vis, li as u32 + 1, &mut blocks[*bi]) as usize;
-        }
         if n_done == n_px {
             break;
         }
