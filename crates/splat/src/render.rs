@@ -227,26 +227,31 @@ pub(crate) fn fold_cotangents<T: Real>(
     check_len("cotangent depth_expected [H,W]", cot.depth_expected, n)?;
     let mut vc = vec![[T::zero(); 4]; n];
     let mut va = vec![T::zero(); n];
-    for p in 0..n {
-        if let Some(r) = cot.rgb {
-            vc[p][0] = r[3 * p];
-            vc[p][1] = r[3 * p + 1];
-            vc[p][2] = r[3 * p + 2];
-        }
-        if let Some(d) = cot.depth {
-            vc[p][3] = d[p];
-        }
-        if let Some(a) = cot.alpha {
-            va[p] = a[p];
-        }
-        if let Some(e) = cot.depth_expected {
-            let a = fwd.alpha[p];
-            if a >= T::c(1e-10) {
-                vc[p][3] = vc[p][3] + e[p] / a;
-                va[p] = va[p] - e[p] * fwd.depth[p] / (a * a);
+    // Per pixel and independent: parallel without changing any value.
+    vc.par_iter_mut()
+        .zip(va.par_iter_mut())
+        .enumerate()
+        .with_min_len(4096)
+        .for_each(|(p, (vc, va))| {
+            if let Some(r) = cot.rgb {
+                vc[0] = r[3 * p];
+                vc[1] = r[3 * p + 1];
+                vc[2] = r[3 * p + 2];
             }
-        }
-    }
+            if let Some(d) = cot.depth {
+                vc[3] = d[p];
+            }
+            if let Some(a) = cot.alpha {
+                *va = a[p];
+            }
+            if let Some(e) = cot.depth_expected {
+                let a = fwd.alpha[p];
+                if a >= T::c(1e-10) {
+                    vc[3] = vc[3] + e[p] / a;
+                    *va = *va - e[p] * fwd.depth[p] / (a * a);
+                }
+            }
+        });
     Ok((vc, va))
 }
 
