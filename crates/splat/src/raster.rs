@@ -497,27 +497,11 @@ fn forward_tile<T: Real>(
     blocks
 }
 
-/// [`forward_tile`] compiled for AVX2 / AVX-512 (same operations, same results; see `simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(unsafe_code)]
-unsafe fn forward_tile_avx2<T: Real>(
-    seg: &[Splat2d<T>],
-    rect: (usize, usize, usize, usize),
-    bpr: usize,
-) -> Vec<FwdBlock<T>> {
-    forward_tile(seg, rect, bpr)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
-#[allow(unsafe_code)]
-unsafe fn forward_tile_avx512<T: Real>(
-    seg: &[Splat2d<T>],
-    rect: (usize, usize, usize, usize),
-    bpr: usize,
-) -> Vec<FwdBlock<T>> {
-    forward_tile(seg, rect, bpr)
+crate::simd::multiversion! {
+    /// [`forward_tile`] in the best instruction set of the CPU (same operations, same bits).
+    fn forward_tile_best<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+        forward_tile(seg, rect, bpr)
+    }
 }
 
 /// Composites every tile front to back, in parallel over tile rows, each writing its own band
@@ -550,18 +534,7 @@ pub(crate) fn rasterize_forward<T: Real>(
                 for tx in 0..bins.tiles_x {
                     let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
                     let seg = &lists.splats[tx];
-                    let blocks = match crate::simd::level() {
-                        // SAFETY: the CPU features each variant is compiled for were detected at run time.
-                        #[cfg(target_arch = "x86_64")]
-                        #[allow(unsafe_code)]
-                        crate::simd::Level::Avx512 => unsafe {
-                            forward_tile_avx512(seg, rect, bpr)
-                        },
-                        #[cfg(target_arch = "x86_64")]
-                        #[allow(unsafe_code)]
-                        crate::simd::Level::Avx2 => unsafe { forward_tile_avx2(seg, rect, bpr) },
-                        _ => forward_tile(seg, rect, bpr),
-                    };
+                    let blocks = forward_tile_best(seg, rect, bpr);
                     let (x0, x1, y0, y1) = rect;
                     for py in y0..y1 {
                         for px in x0..x1 {
@@ -814,31 +787,20 @@ fn backward_tile<T: Real>(
     grads
 }
 
-/// Arguments of [`backward_tile`].
-type BwdArgs<'a, T> = (
-    &'a [Splat2d<T>],
-    &'a RasterOut<T>,
-    [T; 3],
-    &'a [[T; 4]],
-    &'a [T],
-    (usize, usize, usize, usize),
-    usize,
-    usize,
-);
-
-/// [`backward_tile`] compiled for AVX2 / AVX-512 (same operations, same results; see `simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(unsafe_code)]
-unsafe fn backward_tile_avx2<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
-    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
-#[allow(unsafe_code)]
-unsafe fn backward_tile_avx512<T: Real>(a: BwdArgs<'_, T>) -> Vec<SplatGrad<T>> {
-    backward_tile(a.0, a.1, a.2, a.3, a.4, a.5, a.6, a.7)
+crate::simd::multiversion! {
+    /// [`backward_tile`] in the best instruction set of the CPU (same operations, same bits).
+    fn backward_tile_best<T: Real>(
+        seg: &[Splat2d<T>],
+        fwd: &RasterOut<T>,
+        background: [T; 3],
+        v_color: &[[T; 4]],
+        v_alpha: &[T],
+        rect: (usize, usize, usize, usize),
+        width: usize,
+        bpr: usize,
+    ) -> Vec<SplatGrad<T>> {
+        backward_tile(seg, fwd, background, v_color, v_alpha, rect, width, bpr)
+    }
 }
 
 /// Reverse sweep over every tile, in parallel over tile rows. `v_color`: `[H*W]` of
@@ -862,8 +824,8 @@ pub(crate) fn rasterize_backward<T: Real>(
             let mut out = Vec::new();
             for tx in 0..bins.tiles_x {
                 let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
-                let args = (
-                    &lists.splats[tx][..],
+                let grads = backward_tile_best(
+                    &lists.splats[tx],
                     fwd,
                     background,
                     v_color,
@@ -872,18 +834,6 @@ pub(crate) fn rasterize_backward<T: Real>(
                     width,
                     bpr,
                 );
-                let grads = match crate::simd::level() {
-                    // SAFETY: the CPU features each variant is compiled for were detected at run time.
-                    #[cfg(target_arch = "x86_64")]
-                    #[allow(unsafe_code)]
-                    crate::simd::Level::Avx512 => unsafe { backward_tile_avx512(args) },
-                    #[cfg(target_arch = "x86_64")]
-                    #[allow(unsafe_code)]
-                    crate::simd::Level::Avx2 => unsafe { backward_tile_avx2(args) },
-                    _ => backward_tile(
-                        args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7,
-                    ),
-                };
                 out.extend(
                     lists.ids[tx]
                         .iter()

@@ -1,6 +1,6 @@
 //! Runtime instruction-set selection for the tile kernels. The kernels are written once as plain
-//! Rust with fixed-width, branch-free lane loops; `raster` compiles them again with AVX2 and with
-//! AVX-512 enabled and calls the best copy the CPU supports. Every copy does the same IEEE
+//! Rust with fixed-width, branch-free lane loops; [`multiversion`] compiles them again with AVX2
+//! and with AVX-512 enabled and calls the best copy the CPU supports. Every copy does the same IEEE
 //! operations in the same order (Rust never contracts `a * b + c` into an FMA), so they give
 //! bit-identical results: the choice changes speed only. `NEMOSPLAT_SIMD=portable|avx2|avx512`
 //! caps the level (for benchmarks and tests).
@@ -65,3 +65,43 @@ fn detected() -> Level {
         detect().min(cap)
     })
 }
+
+/// Defines `$name`, a function with the signature given, that runs `$body` compiled for the best
+/// instruction set the CPU has (AVX-512, AVX2 or the portable baseline). `$body` must only call
+/// `#[inline(always)]` code so that it is really compiled three times.
+macro_rules! multiversion {
+    (
+        $(#[$meta:meta])*
+        fn $name:ident<$T:ident: Real>($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block
+    ) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name<$T: Real>($($arg: $ty),*) -> $ret {
+            #[inline(always)]
+            fn portable<$T: Real>($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            #[allow(unsafe_code)]
+            unsafe fn avx2<$T: Real>($($arg: $ty),*) -> $ret {
+                portable($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
+            #[allow(unsafe_code)]
+            unsafe fn avx512<$T: Real>($($arg: $ty),*) -> $ret {
+                portable($($arg),*)
+            }
+            match $crate::simd::level() {
+                // SAFETY: each copy runs only where `level` detected its CPU features.
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code)]
+                $crate::simd::Level::Avx512 => unsafe { avx512($($arg),*) },
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code)]
+                $crate::simd::Level::Avx2 => unsafe { avx2($($arg),*) },
+                _ => portable($($arg),*),
+            }
+        }
+    };
+}
+pub(crate) use multiversion;
