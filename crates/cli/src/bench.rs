@@ -228,9 +228,10 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         }
     }
     println!(
-        "nemosplat bench render: {} rayon threads, kernels {:?}, {} timed runs per cell (median), SH degree 3",
+        "nemosplat bench render: {} rayon threads, kernels: forward {:?}, backward {:?}; {} timed runs per cell (median), SH degree 3",
         threads,
         nemosplat_splat::simd::level(),
+        nemosplat_splat::simd::level().min(nemosplat_splat::simd::Level::Avx2),
         a.repeats
     );
     println!();

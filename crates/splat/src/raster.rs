@@ -498,6 +498,7 @@ fn forward_tile<T: Real>(
 }
 
 crate::simd::multiversion! {
+    avx512,
     /// [`forward_tile`] in the best instruction set of the CPU (same operations, same bits).
     fn forward_tile_best<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
         forward_tile(seg, rect, bpr)
@@ -788,6 +789,7 @@ fn backward_tile<T: Real>(
 }
 
 crate::simd::multiversion! {
+    avx2,
     /// [`backward_tile`] in the best instruction set of the CPU (same operations, same bits).
     fn backward_tile_best<T: Real>(
         seg: &[Splat2d<T>],

@@ -19,6 +19,18 @@ pub enum Level {
     Avx512,
 }
 
+impl Level {
+    /// The level named by a `multiversion!` cap.
+    #[inline(always)]
+    pub const fn cap(name: &str) -> Level {
+        match name.as_bytes() {
+            b"avx2" => Level::Avx2,
+            b"portable" => Level::Portable,
+            _ => Level::Avx512,
+        }
+    }
+}
+
 fn detect() -> Level {
     #[cfg(target_arch = "x86_64")]
     {
@@ -67,10 +79,12 @@ fn detected() -> Level {
 }
 
 /// Defines `$name`, a function with the signature given, that runs `$body` compiled for the best
-/// instruction set the CPU has (AVX-512, AVX2 or the portable baseline). `$body` must only call
-/// `#[inline(always)]` code so that it is really compiled three times.
+/// instruction set the CPU has, up to the cap given first (`avx512` or `avx2`; the backward tile
+/// kernel is capped at AVX2, which measured 1.5x faster than its AVX-512 copy here). `$body` must
+/// only call `#[inline(always)]` code so that it is really compiled once per level.
 macro_rules! multiversion {
     (
+        $cap:ident,
         $(#[$meta:meta])*
         fn $name:ident<$T:ident: Real>($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block
     ) => {
@@ -87,11 +101,11 @@ macro_rules! multiversion {
             }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
-            #[allow(unsafe_code)]
+            #[allow(unsafe_code, dead_code)]
             unsafe fn avx512<$T: Real>($($arg: $ty),*) -> $ret {
                 portable($($arg),*)
             }
-            match $crate::simd::level() {
+            match $crate::simd::level().min($crate::simd::Level::cap(stringify!($cap))) {
                 // SAFETY: each copy runs only where `level` detected its CPU features.
                 #[cfg(target_arch = "x86_64")]
                 #[allow(unsafe_code)]
