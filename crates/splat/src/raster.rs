@@ -1,12 +1,15 @@
-//! Tile rasterizer: binning of projected Gaussians into square tiles, per-tile depth sort, and
-//! front-to-back compositing (forward) and its reverse sweep (backward), parallel over tiles with
-//! rayon. gsplat 1.5.3 `RasterizeToPixels3DGSFwd.cu` / `...Bwd.cu` semantics
+//! Tile rasterizer: one global depth sort of the visible Gaussians, bucketing by tile row, and
+//! front-to-back compositing (forward) and its reverse sweep (backward), parallel over tile rows
+//! with rayon. gsplat 1.5.3 `RasterizeToPixels3DGSFwd.cu` / `...Bwd.cu` semantics
 //! (`shared/fixtures/raster/README.md`, conventions 6 and 7).
 //!
 //! Per tile, Gaussians are visited in ascending depth (ties by index, as CUB's stable radix sort
-//! gives) and each one only touches the pixels of its opacity-aware box (plus a one-pixel margin):
-//! outside it alpha < 1/255 by construction, so a pixel sees exactly the sequence that a per-pixel
-//! loop over all visible Gaussians would see, and the tile size cannot change a pixel's value.
+//! gives) and each one only touches the pixels of its alpha >= 1/255 ellipse (widened by a pixel
+//! for rounding, and clipped to its opacity-aware box): outside it alpha < 1/255 by construction,
+//! so a pixel sees exactly the sequence that a per-pixel loop over all visible Gaussians would see,
+//! and the tile size cannot change a pixel's value. Pixels are processed in blocks of `LANES`
+//! with fixed-width, branch-free lane loops; `simd::multiversion!` compiles them per instruction
+//! set with identical results.
 
 use crate::project::{Projected, ALPHA_THRESHOLD};
 use crate::real::Real;
