@@ -1,0 +1,24 @@
+//! `nemosplat-eval`: the metrics NemoSplat is judged by (paper, Experiments, Table 1), exact to the
+//! tools the field reports with (`shared/fixtures/metrics/`):
+//! - [`image`]: PSNR, SSIM as INRIA 3DGS computes it and as scikit-image does (float64);
+//! - [`ate`]: absolute trajectory error after no / SE(3) / Sim(3) Umeyama alignment, with evo's
+//!   timestamp association, on TUM trajectory files.
+//!
+//! Not here yet: LPIPS (the network and its weights), UCIQE / UIQM, reports and plots.
+
+pub mod ate;
+pub mod image;
+
+/// Errors of the metrics: mismatched inputs or unreadable files (named).
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    #[error("{path}: {msg}")]
+    File { path: String, msg: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, EvalError>;

@@ -1,0 +1,171 @@
+//! Parity of PSNR, SSIM (both conventions) and ATE (none / SE3 / Sim3, evo statistics) against
+//! every case in `$NEMOSPLAT_FIXTURES/metrics/` (default `../shared/fixtures`); fails when none.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
+
+use nemosplat_eval::ate::{ate, read_tum, Alignment};
+use nemosplat_eval::image::{psnr, ssim_3dgs, ssim_skimage};
+use std::path::{Path, PathBuf};
+
+fn fixtures_root() -> PathBuf {
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    match std::env::var_os("NEMOSPLAT_FIXTURES") {
+        Some(p) if Path::new(&p).is_absolute() => PathBuf::from(p),
+        Some(p) => ws.join(p),
+        None => ws.join("../shared/fixtures"),
+    }
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap()
+}
+
+fn f32_tensor(st: &safetensors::SafeTensors<'_>, key: &str) -> Vec<f64> {
+    let t = st.tensor(key).unwrap();
+    t.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
+        .collect()
+}
+
+fn png_rgb(path: &Path) -> Vec<f64> {
+    let img = image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8();
+    img.as_raw().iter().map(|&v| v as f64 / 255.0).collect()
+}
+
+#[test]
+fn psnr_and_ssim_match_every_image_pair() {
+    let dir = fixtures_root().join("metrics/image_pairs");
+    let meta = json(&dir.join("metrics.json"));
+    let pairs = meta["pairs"].as_object().expect("pairs");
+    assert!(
+        !pairs.is_empty(),
+        "no image-pair cases in {}",
+        dir.display()
+    );
+    // Real images are referenced relative to shared/, the parent of the fixtures folder.
+    let shared = fixtures_root().join("..");
+    for (name, p) in pairs {
+        let shape = p["shape_hwc"].as_array().unwrap();
+        let (h, w) = (
+            shape[0].as_u64().unwrap() as usize,
+            shape[1].as_u64().unwrap() as usize,
+        );
+        let (a, b) = if p["kind"] == "synthetic" {
+            let bytes = std::fs::read(dir.join(p["file"].as_str().unwrap())).unwrap();
+            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            (f32_tensor(&st, "a"), f32_tensor(&st, "b"))
+        } else {
+            (
+                png_rgb(&shared.join(p["a_decoded_png"].as_str().unwrap())),
+                png_rgb(&shared.join(p["b_decoded_png"].as_str().unwrap())),
+            )
+        };
+        let v = &p["values"];
+        let got = [
+            ("psnr", psnr(&a, &b).unwrap()),
+            ("ssim_3dgs", ssim_3dgs(&a, &b, w, h).unwrap()),
+            ("ssim_skimage", ssim_skimage(&a, &b, w, h).unwrap()),
+        ];
+        for (k, g) in got {
+            let want = v[k].as_f64().unwrap();
+            assert!(
+                (g - want).abs() <= 1e-6,
+                "{name}: {k} = {g}, reference {want}"
+            );
+        }
+        eprintln!("image pair ok: {name}");
+    }
+    assert_eq!(
+        psnr(&[0.5; 12], &[0.5; 12]).unwrap(),
+        f64::INFINITY,
+        "identical images give infinite PSNR"
+    );
+}
+
+#[test]
+fn ate_matches_evo_for_every_trajectory_pair() {
+    let dir = fixtures_root().join("metrics/ate");
+    let meta = json(&dir.join("ate.json"));
+    let cases = meta["cases"].as_object().expect("cases");
+    assert!(!cases.is_empty(), "no ATE cases in {}", dir.display());
+    for (name, c) in cases {
+        let r = read_tum(&dir.join(c["ref"].as_str().unwrap())).unwrap();
+        let e = read_tum(&dir.join(c["est"].as_str().unwrap())).unwrap();
+        assert_eq!(
+            r.len() as u64,
+            c["n_ref"].as_u64().unwrap(),
+            "{name}: n_ref"
+        );
+        assert_eq!(
+            e.len() as u64,
+            c["n_est"].as_u64().unwrap(),
+            "{name}: n_est"
+        );
+        for (mode, align) in [
+            ("none", Alignment::None),
+            ("se3", Alignment::Se3),
+            ("sim3", Alignment::Sim3),
+        ] {
+            let res = ate(&r, &e, align, 0.01).unwrap();
+            let d = &c["details"][mode];
+            assert_eq!(
+                res.n_pairs as u64,
+                d["n_pairs"].as_u64().unwrap(),
+                "{name}/{mode}: pairs"
+            );
+            let close = |k: &str, g: f64| {
+                let want = d[k].as_f64().unwrap();
+                assert!(
+                    (g - want).abs() <= 1e-6 * want.abs().max(1.0),
+                    "{name}/{mode}: {k} = {g}, evo {want}"
+                );
+            };
+            close("rmse", res.rmse);
+            close("mean", res.mean);
+            close("median", res.median);
+            close("std", res.std);
+            close("min", res.min);
+            close("max", res.max);
+            close("sse", res.sse);
+            close("scale", res.alignment.scale);
+            if let Some(rot) = d["rotation"].as_array() {
+                for i in 0..3 {
+                    for j in 0..3 {
+                        let want = rot[i][j].as_f64().unwrap();
+                        assert!(
+                            (res.alignment.rotation[i][j] - want).abs() <= 1e-6,
+                            "{name}/{mode}: R[{i}][{j}]"
+                        );
+                    }
+                }
+            }
+        }
+        eprintln!("ate ok: {name}");
+    }
+}
+
+#[test]
+fn a_trajectory_against_itself_has_zero_error_and_bad_files_are_named() {
+    let dir = fixtures_root().join("metrics/ate");
+    let path = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().ends_with("_ref.txt"))
+        .expect("a reference trajectory");
+    let r = read_tum(&path).unwrap();
+    for align in [Alignment::None, Alignment::Se3, Alignment::Sim3] {
+        let res = ate(&r, &r, align, 0.01).unwrap();
+        assert!(res.rmse <= 1e-9, "{align:?}: rmse {}", res.rmse);
+    }
+    let e = nemosplat_eval::ate::parse_tum("bad.txt", "1.0 2 3\n").unwrap_err();
+    assert!(
+        e.to_string().contains("bad.txt") && e.to_string().contains("line 1"),
+        "{e}"
+    );
+}
