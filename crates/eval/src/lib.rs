@@ -4,10 +4,13 @@
 //! - [`ate`]: absolute trajectory error after no / SE(3) / Sim(3) Umeyama alignment, with evo's
 //!   timestamp association, on TUM trajectory files.
 //!
-//! Not here yet: LPIPS (the network and its weights), UCIQE / UIQM, reports and plots.
+//! - [`quality`]: the no-reference underwater scores UCIQE and UIQM.
+//!
+//! Not here yet: LPIPS (the network and its weights), reports and plots.
 
 pub mod ate;
 pub mod image;
+pub mod quality;
 
 /// Errors of the metrics: mismatched inputs or unreadable files (named).
 #[derive(Debug, thiserror::Error)]

@@ -169,3 +169,49 @@ fn a_trajectory_against_itself_has_zero_error_and_bad_files_are_named() {
         "{e}"
     );
 }
+
+#[test]
+fn uciqe_and_uiqm_match_every_image() {
+    use nemosplat_eval::quality::{uciqe, uiqm};
+    let dir = fixtures_root().join("metrics/uciqe_uiqm");
+    let meta = json(&dir.join("uciqe_uiqm.json"));
+    let images = meta["images"].as_object().expect("images");
+    assert!(
+        !images.is_empty(),
+        "no UCIQE/UIQM cases in {}",
+        dir.display()
+    );
+    let shared = fixtures_root().join("..");
+    for (name, e) in images {
+        let path = if e["kind"] == "synthetic" {
+            dir.join(e["file"].as_str().unwrap())
+        } else {
+            // JPEGs come with a lossless copy of libjpeg-turbo's decode; PNGs are used as they are.
+            shared.join(e.get("decoded_png").unwrap_or(&e["file"]).as_str().unwrap())
+        };
+        let img = image::open(&path)
+            .unwrap_or_else(|err| panic!("{}: {err}", path.display()))
+            .to_rgb8();
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let u = uciqe(img.as_raw(), w, h).unwrap();
+        let q = uiqm(img.as_raw(), w, h).unwrap();
+        let uc = &e["uciqe_components"];
+        let qc = &e["uiqm_components"];
+        for (k, g, want) in [
+            ("uciqe", u.uciqe, e["uciqe"].as_f64().unwrap()),
+            ("sigma_c", u.sigma_c, uc["sigma_c"].as_f64().unwrap()),
+            ("con_l", u.con_l, uc["con_l"].as_f64().unwrap()),
+            ("mu_s", u.mu_s, uc["mu_s"].as_f64().unwrap()),
+            ("uiqm", q.uiqm, e["uiqm"].as_f64().unwrap()),
+            ("uicm", q.uicm, qc["uicm"].as_f64().unwrap()),
+            ("uism", q.uism, qc["uism"].as_f64().unwrap()),
+            ("uiconm", q.uiconm, qc["uiconm"].as_f64().unwrap()),
+        ] {
+            assert!(
+                (g - want).abs() <= 1e-4,
+                "{name}: {k} = {g}, reference {want}"
+            );
+        }
+    }
+    eprintln!("uciqe/uiqm ok: {} images", images.len());
+}
