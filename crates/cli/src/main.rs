@@ -1,8 +1,10 @@
 //! `nemosplat`: the command-line tool, thin over the libraries.
-//! Subcommands: `render` (rasterize a scene file) and `bench` (benchmarks).
+//! Subcommands: `render` (rasterize a scene file), `quality` (UCIQE / UIQM of images) and `bench`
+//! (benchmarks).
 
 mod alloc;
 mod bench;
+mod quality_cmd;
 mod render_cmd;
 
 use anyhow::Result;
@@ -26,6 +28,8 @@ struct Cli {
 enum Command {
     /// Render a 3DGS scene (.ply or .splat) from a camera to PNG, depth PNG and raw safetensors.
     Render(render_cmd::RenderArgs),
+    /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
+    Quality(quality_cmd::QualityArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -56,5 +60,6 @@ fn run() -> Result<()> {
     match &cli.command {
         Command::Render(a) => render_cmd::run(a),
         Command::Bench(b) => bench::run(b),
+        Command::Quality(q) => quality_cmd::run(q),
     }
 }
