@@ -222,9 +222,8 @@ fn uciqe_and_uiqm_match_every_image() {
 fn lpips_dir() -> PathBuf {
     match std::env::var_os("NEMOSPLAT_LPIPS_DIR") {
         Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(std::env::var_os("HOME").expect("HOME")).join(".cache/nemosplat/lpips")
-        }
+        None => PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/tmp".into()))
+            .join(".cache/nemosplat/lpips"),
     }
 }
 
