@@ -37,6 +37,31 @@ fn png_rgb(path: &Path) -> Vec<f64> {
     img.as_raw().iter().map(|&v| v as f64 / 255.0).collect()
 }
 
+/// The two images `[H, W, 3]` of an image-pair case, and (W, H). Synthetic pairs are float32
+/// safetensors beside `metrics.json`; real pairs are decoded PNGs relative to `shared/`.
+fn load_pair(
+    dir: &Path,
+    shared: &Path,
+    p: &serde_json::Value,
+) -> (Vec<f64>, Vec<f64>, usize, usize) {
+    let shape = p["shape_hwc"].as_array().unwrap();
+    let (h, w) = (
+        shape[0].as_u64().unwrap() as usize,
+        shape[1].as_u64().unwrap() as usize,
+    );
+    let (a, b) = if p["kind"] == "synthetic" {
+        let bytes = std::fs::read(dir.join(p["file"].as_str().unwrap())).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        (f32_tensor(&st, "a"), f32_tensor(&st, "b"))
+    } else {
+        (
+            png_rgb(&shared.join(p["a_decoded_png"].as_str().unwrap())),
+            png_rgb(&shared.join(p["b_decoded_png"].as_str().unwrap())),
+        )
+    };
+    (a, b, w, h)
+}
+
 #[test]
 fn psnr_and_ssim_match_every_image_pair() {
     let dir = fixtures_root().join("metrics/image_pairs");
@@ -50,21 +75,7 @@ fn psnr_and_ssim_match_every_image_pair() {
     // Real images are referenced relative to shared/, the parent of the fixtures folder.
     let shared = fixtures_root().join("..");
     for (name, p) in pairs {
-        let shape = p["shape_hwc"].as_array().unwrap();
-        let (h, w) = (
-            shape[0].as_u64().unwrap() as usize,
-            shape[1].as_u64().unwrap() as usize,
-        );
-        let (a, b) = if p["kind"] == "synthetic" {
-            let bytes = std::fs::read(dir.join(p["file"].as_str().unwrap())).unwrap();
-            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-            (f32_tensor(&st, "a"), f32_tensor(&st, "b"))
-        } else {
-            (
-                png_rgb(&shared.join(p["a_decoded_png"].as_str().unwrap())),
-                png_rgb(&shared.join(p["b_decoded_png"].as_str().unwrap())),
-            )
-        };
+        let (a, b, w, h) = load_pair(&dir, &shared, p);
         let v = &p["values"];
         let got = [
             ("psnr", psnr(&a, &b).unwrap()),
@@ -252,21 +263,7 @@ fn lpips_alex_and_vgg_match_every_image_pair() {
         ),
     ];
     for (name, p) in pairs {
-        let shape = p["shape_hwc"].as_array().unwrap();
-        let (h, w) = (
-            shape[0].as_u64().unwrap() as usize,
-            shape[1].as_u64().unwrap() as usize,
-        );
-        let (a, b) = if p["kind"] == "synthetic" {
-            let bytes = std::fs::read(dir.join(p["file"].as_str().unwrap())).unwrap();
-            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-            (f32_tensor(&st, "a"), f32_tensor(&st, "b"))
-        } else {
-            (
-                png_rgb(&shared.join(p["a_decoded_png"].as_str().unwrap())),
-                png_rgb(&shared.join(p["b_decoded_png"].as_str().unwrap())),
-            )
-        };
+        let (a, b, w, h) = load_pair(&dir, &shared, p);
         let (a, b): (Vec<f32>, Vec<f32>) = (
             a.iter().map(|&v| v as f32).collect(),
             b.iter().map(|&v| v as f32).collect(),
