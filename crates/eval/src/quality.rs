@@ -174,18 +174,26 @@ fn sobel_mag(c: &[f64], w: usize, h: usize) -> Vec<f64> {
     out
 }
 
+/// (max, min) over block (`bx`, `by`) of 10x10 pixels anchored top-left, all `ch` interleaved
+/// channels of `x` (`[H, W, ch]`).
+fn block_extrema(x: &[f64], w: usize, ch: usize, bx: usize, by: usize) -> (f64, f64) {
+    let (mut mx, mut mn) = (f64::NEG_INFINITY, f64::INFINITY);
+    for r in by * 10..by * 10 + 10 {
+        let row = &x[(r * w + bx * 10) * ch..(r * w + bx * 10 + 10) * ch];
+        for &v in row {
+            mx = mx.max(v);
+            mn = mn.min(v);
+        }
+    }
+    (mx, mn)
+}
+
 /// EME over `k1 x k2` 10x10 blocks anchored top-left.
 fn eme(x: &[f64], w: usize, k1: usize, k2: usize) -> f64 {
     let mut s = 0.0;
     for by in 0..k2 {
         for bx in 0..k1 {
-            let (mut mx, mut mn) = (f64::NEG_INFINITY, f64::INFINITY);
-            for r in by * 10..by * 10 + 10 {
-                for c in bx * 10..bx * 10 + 10 {
-                    mx = mx.max(x[r * w + c]);
-                    mn = mn.min(x[r * w + c]);
-                }
-            }
+            let (mx, mn) = block_extrema(x, w, 1, bx, by);
             if mn != 0.0 && mx != 0.0 {
                 s += (mx / mn).ln();
             }
@@ -221,19 +229,11 @@ pub fn uiqm(rgb: &[u8], w: usize, h: usize) -> Result<Uiqm> {
         eme(&edge, w, k1, k2)
     };
     let uism = 0.299 * eme_of(&r) + 0.587 * eme_of(&g) + 0.114 * eme_of(&b);
+    let rgb_f: Vec<f64> = rgb.iter().map(|&v| v as f64).collect();
     let mut s = 0.0;
     for by in 0..k2 {
         for bx in 0..k1 {
-            let (mut mx, mut mn) = (f64::NEG_INFINITY, f64::INFINITY);
-            for rr in by * 10..by * 10 + 10 {
-                for cc in bx * 10..bx * 10 + 10 {
-                    for c in 0..3 {
-                        let v = rgb[3 * (rr * w + cc) + c] as f64;
-                        mx = mx.max(v);
-                        mn = mn.min(v);
-                    }
-                }
-            }
+            let (mx, mn) = block_extrema(&rgb_f, w, 3, bx, by);
             let (top, bot) = (mx - mn, mx + mn);
             if top != 0.0 && bot != 0.0 {
                 let q = top / bot;

@@ -15,6 +15,23 @@ fn fixtures_root() -> PathBuf {
     }
 }
 
+/// The fixture folder `metrics/<sub>`, and the non-empty object `key` of its JSON `file`.
+fn fixture_cases(
+    sub: &str,
+    file: &str,
+    key: &str,
+) -> (PathBuf, serde_json::Map<String, serde_json::Value>) {
+    let dir = fixtures_root().join("metrics").join(sub);
+    let meta = json(&dir.join(file));
+    let cases = meta[key].as_object().cloned().unwrap_or_default();
+    assert!(
+        !cases.is_empty(),
+        "no {key} cases in {}",
+        dir.join(file).display()
+    );
+    (dir, cases)
+}
+
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(
         &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
@@ -64,17 +81,10 @@ fn load_pair(
 
 #[test]
 fn psnr_and_ssim_match_every_image_pair() {
-    let dir = fixtures_root().join("metrics/image_pairs");
-    let meta = json(&dir.join("metrics.json"));
-    let pairs = meta["pairs"].as_object().expect("pairs");
-    assert!(
-        !pairs.is_empty(),
-        "no image-pair cases in {}",
-        dir.display()
-    );
+    let (dir, pairs) = fixture_cases("image_pairs", "metrics.json", "pairs");
     // Real images are referenced relative to shared/, the parent of the fixtures folder.
     let shared = fixtures_root().join("..");
-    for (name, p) in pairs {
+    for (name, p) in &pairs {
         let (a, b, w, h) = load_pair(&dir, &shared, p);
         let v = &p["values"];
         let got = [
@@ -100,11 +110,8 @@ fn psnr_and_ssim_match_every_image_pair() {
 
 #[test]
 fn ate_matches_evo_for_every_trajectory_pair() {
-    let dir = fixtures_root().join("metrics/ate");
-    let meta = json(&dir.join("ate.json"));
-    let cases = meta["cases"].as_object().expect("cases");
-    assert!(!cases.is_empty(), "no ATE cases in {}", dir.display());
-    for (name, c) in cases {
+    let (dir, cases) = fixture_cases("ate", "ate.json", "cases");
+    for (name, c) in &cases {
         let r = read_tum(&dir.join(c["ref"].as_str().unwrap())).unwrap();
         let e = read_tum(&dir.join(c["est"].as_str().unwrap())).unwrap();
         assert_eq!(
@@ -184,16 +191,9 @@ fn a_trajectory_against_itself_has_zero_error_and_bad_files_are_named() {
 #[test]
 fn uciqe_and_uiqm_match_every_image() {
     use nemosplat_eval::quality::{uciqe, uiqm};
-    let dir = fixtures_root().join("metrics/uciqe_uiqm");
-    let meta = json(&dir.join("uciqe_uiqm.json"));
-    let images = meta["images"].as_object().expect("images");
-    assert!(
-        !images.is_empty(),
-        "no UCIQE/UIQM cases in {}",
-        dir.display()
-    );
+    let (dir, images) = fixture_cases("uciqe_uiqm", "uciqe_uiqm.json", "images");
     let shared = fixtures_root().join("..");
-    for (name, e) in images {
+    for (name, e) in &images {
         let path = if e["kind"] == "synthetic" {
             dir.join(e["file"].as_str().unwrap())
         } else {
@@ -241,14 +241,7 @@ fn lpips_dir() -> PathBuf {
 #[test]
 fn lpips_alex_and_vgg_match_every_image_pair() {
     use nemosplat_eval::lpips::{Lpips, LpipsNet};
-    let dir = fixtures_root().join("metrics/image_pairs");
-    let meta = json(&dir.join("metrics.json"));
-    let pairs = meta["pairs"].as_object().expect("pairs");
-    assert!(
-        !pairs.is_empty(),
-        "no image-pair cases in {}",
-        dir.display()
-    );
+    let (dir, pairs) = fixture_cases("image_pairs", "metrics.json", "pairs");
     let shared = fixtures_root().join("..");
     let nets = [
         (
@@ -262,7 +255,7 @@ fn lpips_alex_and_vgg_match_every_image_pair() {
             Lpips::load(LpipsNet::Vgg, &lpips_dir()).expect("run scripts/fetch_lpips.sh"),
         ),
     ];
-    for (name, p) in pairs {
+    for (name, p) in &pairs {
         let (a, b, w, h) = load_pair(&dir, &shared, p);
         let (a, b): (Vec<f32>, Vec<f32>) = (
             a.iter().map(|&v| v as f32).collect(),

@@ -285,8 +285,8 @@ fn tile_rect(
 
 /// Column spans of `LANES` consecutive rows `py0 + k` of one splat, computed together in a lane
 /// loop (the square roots and divisions of the exact ellipse span vectorise across rows).
-/// Returns inclusive `[lo, hi]` columns per row (as integer-valued floats) (clipped to the tile and the splat's box, widened by
-/// one pixel for rounding); `lo > hi` when the row misses the ellipse.
+/// Returns inclusive `[lo, hi]` columns per row as integer-valued floats, clipped to the tile and
+/// the splat's box and widened by one pixel for rounding; `lo > hi` when the row misses the ellipse.
 #[inline(always)]
 fn span_rows<T: Real>(
     s: &Splat2d<T>,
