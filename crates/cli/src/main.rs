@@ -1,11 +1,13 @@
 //! `nemosplat`: the command-line tool, thin over the libraries.
-//! Subcommands: `render` (rasterize a scene file), `quality` (UCIQE / UIQM of images) and `bench`
-//! (benchmarks).
+//! Subcommands: `render` (rasterize a scene file), `synth` (synthetic sequences), `quality`
+//! (UCIQE / UIQM of images) and `bench` (benchmarks).
 
 mod alloc;
 mod bench;
+mod progress;
 mod quality_cmd;
 mod render_cmd;
+mod synth_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -30,6 +32,8 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
     Quality(quality_cmd::QualityArgs),
+    /// Synthesise an underwater sequence with full ground truth (dataset format).
+    Synth(synth_cmd::SynthArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -61,5 +65,6 @@ fn run() -> Result<()> {
         Command::Render(a) => render_cmd::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Quality(q) => quality_cmd::run(q),
+        Command::Synth(s) => synth_cmd::run(s),
     }
 }

@@ -8,6 +8,10 @@
 use crate::real::Real;
 use std::ops::{Add, Mul, Sub};
 
+/// The degree-0 basis constant `1 / (2 sqrt(pi))`: a DC coefficient `f` gives colour
+/// `0.5 + SH_C0 * f` (gsplat and INRIA add 0.5).
+pub const SH_C0: f64 = 0.2820947917738781;
+
 /// Minimal arithmetic needed to evaluate the SH polynomials.
 pub trait Arith: Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> {
     /// A constant.
