@@ -1,9 +1,10 @@
 //! `nemosplat`: the command-line tool, thin over the libraries.
-//! Subcommands: `render` (rasterize a scene file), `synth` (synthetic sequences), `quality`
+//! Subcommands: `render` (rasterize a scene file), `synth` (synthetic sequences), `eval` (scores and reports), `quality`
 //! (UCIQE / UIQM of images) and `bench` (benchmarks).
 
 mod alloc;
 mod bench;
+mod eval_cmd;
 mod progress;
 mod quality_cmd;
 mod render_cmd;
@@ -32,6 +33,8 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
     Quality(quality_cmd::QualityArgs),
+    /// Score predictions against ground truth (ATE, PSNR, SSIM, LPIPS; metrics.json, table.md).
+    Eval(eval_cmd::EvalArgs),
     /// Synthesise an underwater sequence with full ground truth (dataset format).
     Synth(synth_cmd::SynthArgs),
     /// Benchmarks that print a table of medians and peak memory.
@@ -66,5 +69,6 @@ fn run() -> Result<()> {
         Command::Bench(b) => bench::run(b),
         Command::Quality(q) => quality_cmd::run(q),
         Command::Synth(s) => synth_cmd::run(s),
+        Command::Eval(e) => eval_cmd::run(e),
     }
 }

@@ -124,6 +124,18 @@ pub struct Similarity {
     pub scale: f64,
 }
 
+impl Similarity {
+    /// `scale * R p + t`.
+    pub fn apply(&self, p: &[f64; 3]) -> [f64; 3] {
+        let mut q = [0.0; 3];
+        for i in 0..3 {
+            q[i] = self.scale * (0..3).map(|j| self.rotation[i][j] * p[j]).sum::<f64>()
+                + self.translation[i];
+        }
+        q
+    }
+}
+
 /// Umeyama's least-squares similarity mapping `x` onto `y` (evo `geometry.umeyama_alignment`).
 pub fn umeyama(x: &[[f64; 3]], y: &[[f64; 3]], with_scale: bool) -> Result<Similarity> {
     if x.len() != y.len() || x.len() < 3 {
@@ -230,13 +242,11 @@ pub fn ate(
         .iter()
         .zip(&e)
         .map(|(pr, pe)| {
-            let mut d2 = 0.0;
-            for i in 0..3 {
-                let q = sim.scale * (0..3).map(|j| sim.rotation[i][j] * pe[j]).sum::<f64>()
-                    + sim.translation[i];
-                d2 += (pr[i] - q) * (pr[i] - q);
-            }
-            d2.sqrt()
+            let q = sim.apply(pe);
+            (0..3)
+                .map(|i| (pr[i] - q[i]) * (pr[i] - q[i]))
+                .sum::<f64>()
+                .sqrt()
         })
         .collect();
     let n = errs.len() as f64;
