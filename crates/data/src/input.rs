@@ -48,7 +48,7 @@ impl Default for FrameSelect {
 impl FrameSelect {
     fn keeps(&self, i: usize, kept: usize) -> (bool, bool) {
         let done = self.max_frames.is_some_and(|m| kept >= m);
-        (!done && i % self.stride.max(1) == 0, done)
+        (!done && i.is_multiple_of(self.stride.max(1)), done)
     }
 }
 
@@ -56,7 +56,7 @@ impl FrameSelect {
 #[derive(Debug)]
 pub enum Input {
     /// A NemoSplat sequence folder; its `images/` are the frames.
-    Sequence(Sequence),
+    Sequence(Box<Sequence>),
     /// A folder of images in name order (natural order: `img2` before `img10`), with the COLMAP
     /// model found beside them, if any.
     Images {
@@ -90,7 +90,7 @@ impl Input {
             return Err(DataError::format(path, "no such file or folder"));
         }
         if Sequence::is_sequence(path) {
-            return Ok(Input::Sequence(Sequence::open(path)?));
+            return Ok(Input::Sequence(Box::new(Sequence::open(path)?)));
         }
         let images = path.join("images");
         let (dir, colmap) = if images.is_dir() {
