@@ -252,3 +252,42 @@ fn video_is_decoded_by_the_system_ffmpeg() {
     let e = Input::open(&junk).unwrap_err().to_string();
     assert!(e.contains("junk.mp4") && e.contains("ffprobe"), "{e}");
 }
+
+/// The real underwater images of `$NEMOSPLAT_REAL_DATA` (default `../shared/data/real`).
+fn real_data() -> std::path::PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    match std::env::var_os("NEMOSPLAT_REAL_DATA") {
+        Some(p) if Path::new(&p).is_absolute() => p.into(),
+        Some(p) => root.join(p),
+        None => root.join("../shared/data/real"),
+    }
+}
+
+#[test]
+fn real_footage_folder_reads_in_natural_order() {
+    let dir = real_data().join("funie_gan_decoded/A");
+    let input = Input::open(&dir).unwrap();
+    let frames = collect(&input, FrameSelect::default());
+    assert_eq!(frames.len(), 23, "the 23 FUnIE-GAN test images");
+    let names: Vec<String> = frames.iter().map(|f| f.name.clone()).collect();
+    let want: Vec<String> = (1..=23).map(|i| i.to_string()).collect();
+    assert_eq!(names, want, "natural order 1, 2, ..., 23");
+    assert!(
+        frames
+            .iter()
+            .all(|f| (f.rgb.width, f.rgb.height) == (256, 256)),
+        "256x256"
+    );
+    // JPEGs of the same footage decode to the same size and nearly the same pixels (the `image`
+    // crate's decoder differs from libjpeg-turbo by a few levels; see the data README).
+    let jpegs = collect(
+        &Input::open(&real_data().join("funie_gan/A")).unwrap(),
+        FrameSelect::default(),
+    );
+    assert_eq!(jpegs.len(), 23, "JPEG folder");
+    let d = max_diff(&jpegs[0].rgb.data, &frames[0].rgb.data);
+    assert!(
+        d > 0.0 && d <= 12.0 / 255.0,
+        "JPEG decode within a few levels: {d}"
+    );
+}
