@@ -191,7 +191,7 @@ fn score_sequence(
         let aligned: Vec<[f64; 3]> = tp.positions.iter().map(|p| r.alignment.apply(p)).collect();
         let title = format!("{name}: ATE RMSE {:.4} ({:?})", r.rmse, a.align);
         let cv = plot_trajectories(&tg.positions, &aligned, &title, 720, 600);
-        let png = encode_rgb8(&cv.rgb, cv.width, cv.height)?;
+        let png = nemosplat_data::io::encode_rgb8_png(&cv.rgb, cv.width, cv.height)?;
         write_atomic(&out.join(format!("trajectory_{name}.png")), &png)?;
         ate_summary = Some(AteSummary {
             rmse: r.rmse,
@@ -269,13 +269,6 @@ fn score_sequence(
         },
         split.to_string(),
     ))
-}
-
-fn encode_rgb8(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
-    let img = image::RgbImage::from_raw(w as u32, h as u32, rgb.to_vec()).context("plot buffer")?;
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
-    Ok(out)
 }
 
 /// Runs `nemosplat eval`.

@@ -80,14 +80,7 @@ pub fn read_scene(path: &Path) -> Result<Gaussians<f32>> {
 
 /// PNG bytes of an 8-bit RGB image from `[H, W, 3]` floats.
 pub fn rgb_png(rgb: &[f32], w: usize, h: usize) -> Result<Vec<u8>> {
-    let bytes: Vec<u8> = rgb
-        .iter()
-        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-        .collect();
-    let img = image::RgbImage::from_raw(w as u32, h as u32, bytes).context("image buffer size")?;
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
-    Ok(out)
+    Ok(nemosplat_data::io::encode_rgb_png(rgb, w, h)?)
 }
 
 /// PNG bytes of a 16-bit grey image of `values * scale` (clamped to 0..65535).

@@ -28,6 +28,33 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// `nemosplat eval --pred PRED --gt GT --lpips none EXTRA...`.
+fn eval_cmd(pred: &Path, gt: &Path, extra: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "eval",
+        "--pred",
+        pred.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    v.extend(
+        ["--lpips", "none"]
+            .iter()
+            .chain(extra)
+            .map(|x| x.to_string()),
+    );
+    v
+}
+
+fn run_eval(pred: &Path, gt: &Path, extra: &[&str]) -> std::process::Output {
+    let args = eval_cmd(pred, gt, extra);
+    let refs: Vec<&str> = args.iter().map(|x| x.as_str()).collect();
+    nemosplat(&refs)
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
@@ -225,15 +252,7 @@ fn eval_refuses_bad_pairings_naming_the_folder() {
     }
     let pred = t.join("pred");
     copy_dir(&root.join("a"), &pred.join("a"));
-    let out = nemosplat(&[
-        "eval",
-        "--pred",
-        &s(&pred),
-        "--gt",
-        &s(&root),
-        "--lpips",
-        "none",
-    ]);
+    let out = run_eval(&pred, &root, &[]);
     assert!(!out.status.success(), "a missing prediction fails");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -242,33 +261,19 @@ fn eval_refuses_bad_pairings_naming_the_folder() {
     );
     copy_dir(&root.join("b"), &pred.join("b"));
     std::fs::remove_file(pred.join("b/images/000001.png")).unwrap();
-    let out = nemosplat(&[
-        "eval",
-        "--pred",
-        &s(&pred),
-        "--gt",
-        &s(&root),
-        "--lpips",
-        "none",
-        "--split",
-        "frames",
-    ]);
+    let out = run_eval(&pred, &root, &["--split", "frames"]);
     assert!(!out.status.success(), "a missing frame fails");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("000001.png"), "{err}");
     // Both sequences scored once the prediction is complete.
     copy_dir(&root.join("b"), &pred.join("b"));
-    let md = ok(&[
-        "eval",
-        "--pred",
-        &s(&pred),
-        "--gt",
-        &s(&root),
-        "--lpips",
-        "none",
-        "--split",
-        "frames",
-    ]);
+    let out = run_eval(&pred, &root, &["--split", "frames"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let md = String::from_utf8_lossy(&out.stdout);
     assert!(
         md.contains("BoulderShore (a)") && md.contains("Coral (b)"),
         "{md}"

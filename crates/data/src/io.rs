@@ -71,7 +71,14 @@ pub fn encode_rgb_png(rgb: &[f32], width: usize, height: usize) -> Result<Vec<u8
     let p = Path::new("<rgb>");
     check_len(p, "rgb", rgb.len(), 3 * width * height)?;
     let px: Vec<u8> = rgb.iter().map(|&v| quantize_u8(v)).collect();
-    let img = image::RgbImage::from_raw(width as u32, height as u32, px)
+    encode_rgb8_png(&px, width, height)
+}
+
+/// PNG bytes of 8-bit RGB values `[H, W, 3]`.
+pub fn encode_rgb8_png(px: &[u8], width: usize, height: usize) -> Result<Vec<u8>> {
+    let p = Path::new("<rgb8>");
+    check_len(p, "rgb8", px.len(), 3 * width * height)?;
+    let img = image::RgbImage::from_raw(width as u32, height as u32, px.to_vec())
         .ok_or_else(|| DataError::Invalid("rgb buffer size".into()))?;
     encode(image::DynamicImage::ImageRgb8(img), p)
 }

@@ -150,10 +150,11 @@ fn colmap_scene_folder_gets_its_poses() {
     }
 }
 
-fn ffmpeg(args: &[&str], out: &Path) {
+/// Encodes the PNG sequence `pattern` at 25 fps with `codec` arguments into `out`.
+fn ffmpeg(pattern: &str, codec: &[&str], out: &Path) {
     let st = Command::new("ffmpeg")
-        .args(["-v", "error", "-y"])
-        .args(args)
+        .args(["-v", "error", "-y", "-framerate", "25", "-i", pattern])
+        .args(codec)
         .arg(out)
         .status()
         .expect("the system ffmpeg is needed (Debian package ffmpeg; scripts/test.sh installs it)");
@@ -172,19 +173,7 @@ fn video_is_decoded_by_the_system_ffmpeg() {
     let pat = pattern.to_str().unwrap();
     // Lossless: every frame exact.
     let ffv1 = d.join("lossless.mkv");
-    ffmpeg(
-        &[
-            "-framerate",
-            "25",
-            "-i",
-            pat,
-            "-c:v",
-            "ffv1",
-            "-pix_fmt",
-            "bgr0",
-        ],
-        &ffv1,
-    );
+    ffmpeg(pat, &["-c:v", "ffv1", "-pix_fmt", "bgr0"], &ffv1);
     let input = Input::open(&ffv1).unwrap();
     let Input::Video(info) = &input else {
         panic!("a file is a video")
@@ -212,25 +201,10 @@ fn video_is_decoded_by_the_system_ffmpeg() {
     assert_eq!(idx, [0, 3, 6], "stride and limit on video");
     // H.264 with B-frames: the frame count and order survive, the pixels are close.
     let h264 = d.join("bframes.mp4");
-    ffmpeg(
-        &[
-            "-framerate",
-            "25",
-            "-i",
-            pat,
-            "-c:v",
-            "libx264",
-            "-bf",
-            "3",
-            "-g",
-            "6",
-            "-crf",
-            "12",
-            "-pix_fmt",
-            "yuv444p",
-        ],
-        &h264,
-    );
+    let x264 = [
+        "-c:v", "libx264", "-bf", "3", "-g", "6", "-crf", "12", "-pix_fmt", "yuv444p",
+    ];
+    ffmpeg(pat, &x264, &h264);
     let frames = collect(&Input::open(&h264).unwrap(), FrameSelect::default());
     assert_eq!(frames.len(), n, "B-frame stream: every frame");
     for (i, f) in frames.iter().enumerate() {
