@@ -1,0 +1,174 @@
+//! Loading weights by key path (`vb.pp("aggregator").pp("frame_blocks").pp(i)`), exactly the
+//! StreamVGGT / PyTorch state-dict names, so a checkpoint that does not fit fails at load naming
+//! the key: a missing key, a wrong shape, and (in [`Checkpoint::finish`]) any unexpected key.
+//! f16 and bf16 tensors are converted to the model's dtype.
+
+use crate::{ModelError, Result};
+use candle_core::{DType, Device, Tensor};
+use std::cell::RefCell;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::Path;
+
+/// Where parameters come from.
+pub trait Source {
+    /// The tensor `key` with exactly `shape`, in the model dtype.
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor>;
+}
+
+/// The tensors of a checkpoint, with a record of which keys were taken.
+#[derive(Debug)]
+pub struct Checkpoint {
+    pub path: String,
+    tensors: HashMap<String, Tensor>,
+    used: RefCell<BTreeSet<String>>,
+    dtype: DType,
+}
+
+impl Checkpoint {
+    /// Reads a safetensors file (f32, f16 or bf16 tensors).
+    pub fn from_safetensors(path: &Path, dtype: DType, dev: &Device) -> Result<Self> {
+        let tensors =
+            candle_core::safetensors::load(path, dev).map_err(|e| ModelError::Checkpoint {
+                path: path.display().to_string(),
+                msg: format!("cannot read safetensors: {e}"),
+            })?;
+        Ok(Self::from_tensors(
+            &path.display().to_string(),
+            tensors,
+            dtype,
+        ))
+    }
+
+    /// Wraps tensors already in memory (`name` is used in errors).
+    pub fn from_tensors(name: &str, tensors: HashMap<String, Tensor>, dtype: DType) -> Self {
+        Checkpoint {
+            path: name.to_string(),
+            tensors,
+            used: RefCell::new(BTreeSet::new()),
+            dtype,
+        }
+    }
+
+    /// Keeps only the keys under `prefix.`, with the prefix removed (e.g. `weights.` in the
+    /// fixtures).
+    pub fn strip_prefix(mut self, prefix: &str) -> Self {
+        let p = format!("{prefix}.");
+        self.tensors = self
+            .tensors
+            .into_iter()
+            .filter_map(|(k, v)| k.strip_prefix(&p).map(|s| (s.to_string(), v)))
+            .collect();
+        self
+    }
+
+    /// Fails naming every key that was neither used nor under one of `ignored` prefixes
+    /// (e.g. `point_head.`, `track_head.`).
+    pub fn finish(&self, ignored: &[&str]) -> Result<()> {
+        let used = self.used.borrow();
+        let mut extra: Vec<&String> = self
+            .tensors
+            .keys()
+            .filter(|k| !used.contains(*k) && !ignored.iter().any(|p| k.starts_with(p)))
+            .collect();
+        extra.sort();
+        if extra.is_empty() {
+            return Ok(());
+        }
+        let shown: Vec<&str> = extra.iter().take(8).map(|s| s.as_str()).collect();
+        Err(ModelError::Checkpoint {
+            path: self.path.clone(),
+            msg: format!(
+                "{} unexpected key(s) for this configuration: {}{}",
+                extra.len(),
+                shown.join(", "),
+                if extra.len() > 8 { ", ..." } else { "" }
+            ),
+        })
+    }
+}
+
+impl Source for Checkpoint {
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        let t = self
+            .tensors
+            .get(key)
+            .ok_or_else(|| ModelError::Checkpoint {
+                path: self.path.clone(),
+                msg: format!("missing key `{key}` (expected shape {shape:?})"),
+            })?;
+        if t.dims() != shape {
+            return Err(ModelError::Checkpoint {
+                path: self.path.clone(),
+                msg: format!("key `{key}` has shape {:?}, expected {shape:?}", t.dims()),
+            });
+        }
+        self.used.borrow_mut().insert(key.to_string());
+        Ok(t.to_dtype(self.dtype)?)
+    }
+}
+
+/// A source that records the requested keys and shapes and hands out stride-0 zeros (no memory),
+/// to list a configuration's parameters without allocating them.
+#[derive(Debug, Default)]
+pub struct ShapeRecorder {
+    pub keys: RefCell<BTreeMap<String, Vec<usize>>>,
+}
+
+impl Source for ShapeRecorder {
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        self.keys
+            .borrow_mut()
+            .insert(key.to_string(), shape.to_vec());
+        Ok(Tensor::zeros((), DType::F32, &Device::Cpu)?.broadcast_as(shape)?)
+    }
+}
+
+/// A key path into a [`Source`].
+#[derive(Clone)]
+pub struct Vb<'a> {
+    src: &'a dyn Source,
+    prefix: String,
+}
+
+impl std::fmt::Debug for Vb<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Vb({:?})", self.prefix)
+    }
+}
+
+impl<'a> Vb<'a> {
+    /// The root of any source.
+    pub fn new(src: &'a dyn Source) -> Self {
+        Vb {
+            src,
+            prefix: String::new(),
+        }
+    }
+
+    /// The sub-path `name` (a module name or an index).
+    pub fn pp(&self, name: impl std::fmt::Display) -> Vb<'a> {
+        let prefix = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        Vb {
+            src: self.src,
+            prefix,
+        }
+    }
+
+    /// The full key of `name` under this path.
+    pub fn key(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// The tensor `name` with exactly `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.src.get(&self.key(name), shape)
+    }
+}

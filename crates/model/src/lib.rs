@@ -1,0 +1,32 @@
+//! `nemosplat-model`: the NemoSplat network in candle. Today: the Geometry Estimator (paper,
+//! Geometry Estimator), a StreamVGGT-compatible streaming transformer — DINOv2 tokenizer with
+//! registers, alternating frame / causal global attention with qk-norm and 2D RoPE, the
+//! iterative camera head and the DPT depth head — exact to the reference on the
+//! `shared/fixtures/streamvggt` cases, loading StreamVGGT checkpoints by their key names, in batch
+//! or streaming mode with a bounded key/value cache.
+//!
+//! Every op on the forward path has a backward in candle (composed LayerNorm, softmax and RoPE;
+//! resizes as interpolation matrices), so the network can be trained.
+//!
+//! What it does not do (yet): the disentangler, the Gaussian and media heads, text encoders
+//! (issue 5); the point and track heads of StreamVGGT (not needed; their keys are skipped).
+
+pub mod aggregator;
+pub mod block;
+pub mod camera_head;
+pub mod checkpoint;
+pub mod config;
+pub mod dpt;
+pub mod error;
+pub mod geometry;
+pub mod interp;
+pub mod ops;
+pub mod pose;
+pub mod tokenizer;
+
+pub use aggregator::CachePolicy;
+pub use camera_head::CameraStream;
+pub use checkpoint::{Checkpoint, ShapeRecorder, Source, Vb};
+pub use config::GeometryConfig;
+pub use error::{ModelError, Result};
+pub use geometry::{GeometryNet, GeometryOutput, GeometryStream};
