@@ -1,0 +1,212 @@
+//! Checkpoints: the `full` configuration asks for exactly the `needed` keys and shapes of the
+//! public StreamVGGT checkpoint (`keys_full.txt`); a renamed, reshaped or unexpected tensor is
+//! refused naming it; f16 and bf16 checkpoints load; the antialiased bicubic position-embedding
+//! resize matches the reference on every target grid.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
+
+mod common;
+
+use candle_core::{DType, Device, Tensor};
+use common::{cases, check, config, fixture_dir, tensors};
+use nemosplat_model::tokenizer::Tokenizer;
+use nemosplat_model::{Checkpoint, GeometryConfig, GeometryNet, ShapeRecorder};
+use std::collections::{BTreeMap, HashMap};
+
+#[test]
+fn full_config_parameters_equal_the_checkpoint_manifest() {
+    let path = fixture_dir().join("keys_full.txt");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut needed = BTreeMap::new();
+    let mut skipped = 0;
+    for line in text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+    {
+        let f: Vec<&str> = line.split('\t').collect();
+        assert_eq!(f.len(), 4, "manifest line {line:?}");
+        let shape: Vec<usize> = f[1]
+            .trim_matches(|c| c == '(' || c == ')')
+            .split(',')
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| s.trim().parse().unwrap())
+            .collect();
+        if f[3] == "needed" {
+            needed.insert(f[0].to_string(), shape);
+        } else {
+            assert!(
+                f[0].starts_with("point_head.") || f[0].starts_with("track_head."),
+                "{line}"
+            );
+            skipped += 1;
+        }
+    }
+    assert_eq!(needed.len(), 1341, "needed keys in the manifest");
+    let rec = ShapeRecorder::default();
+    GeometryNet::from_source(&rec, &GeometryConfig::full()).unwrap();
+    let got = rec.keys.into_inner();
+    let missing: Vec<&String> = needed.keys().filter(|k| !got.contains_key(*k)).collect();
+    let extra: Vec<&String> = got.keys().filter(|k| !needed.contains_key(*k)).collect();
+    assert!(
+        missing.is_empty() && extra.is_empty(),
+        "missing {missing:?}, extra {extra:?}"
+    );
+    for (k, s) in &needed {
+        assert_eq!(&got[k], s, "shape of {k}");
+    }
+    let params: usize = got.values().map(|s| s.iter().product::<usize>()).sum();
+    eprintln!(
+        "full: {} tensors, {params} parameters; {skipped} point/track-head keys skipped",
+        got.len()
+    );
+}
+
+fn fixture_weights() -> (HashMap<String, Tensor>, GeometryConfig) {
+    let (name, j) = cases("batch").into_iter().next().unwrap();
+    let t = tensors(&name);
+    let w: HashMap<String, Tensor> = t
+        .into_iter()
+        .filter_map(|(k, v)| k.strip_prefix("weights.").map(|s| (s.to_string(), v)))
+        .collect();
+    (w, config(&j))
+}
+
+fn load_err(w: HashMap<String, Tensor>, cfg: &GeometryConfig) -> String {
+    let ck = Checkpoint::from_tensors("ckpt.safetensors", w, DType::F32);
+    GeometryNet::from_checkpoint(&ck, cfg)
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn bad_checkpoints_are_refused_naming_the_key() {
+    let (w, cfg) = fixture_weights();
+    let key = "aggregator.global_blocks.1.attn.k_norm.weight";
+    // Renamed.
+    let mut r = w.clone();
+    let t = r.remove(key).unwrap();
+    r.insert("aggregator.global_blocks.1.attn.k_nrom.weight".into(), t);
+    let e = load_err(r, &cfg);
+    assert!(
+        e.contains("ckpt.safetensors") && e.contains(&format!("missing key `{key}`")),
+        "{e}"
+    );
+    // Reshaped.
+    let mut r = w.clone();
+    r.insert(
+        key.into(),
+        Tensor::zeros(17, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let e = load_err(r, &cfg);
+    assert!(
+        e.contains(key) && e.contains("[17]") && e.contains("[16]"),
+        "{e}"
+    );
+    // Unexpected (point and track heads are allowed).
+    let mut r = w.clone();
+    r.insert(
+        "aggregator.extra_token".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    r.insert(
+        "point_head.norm.weight".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let e = load_err(r, &cfg);
+    assert!(
+        e.contains("1 unexpected key") && e.contains("aggregator.extra_token"),
+        "{e}"
+    );
+    // A file that is not safetensors.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("broken.safetensors");
+    std::fs::write(&p, b"not a checkpoint").unwrap();
+    let e = GeometryNet::load(&p, &cfg, DType::F32, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("broken.safetensors"), "{e}");
+}
+
+#[test]
+fn half_precision_checkpoints_load() {
+    let (w, cfg) = fixture_weights();
+    let dir = tempfile::tempdir().unwrap();
+    let images = tensors("tiny_batch")["input.images"].clone();
+    let reference = {
+        let ck = Checkpoint::from_tensors("f32", w.clone(), DType::F32);
+        GeometryNet::from_checkpoint(&ck, &cfg)
+            .unwrap()
+            .forward_batch(&images)
+            .unwrap()
+    };
+    for dt in [DType::F16, DType::BF16] {
+        let half: HashMap<String, Tensor> = w
+            .iter()
+            .map(|(k, v)| (k.clone(), v.to_dtype(dt).unwrap()))
+            .collect();
+        let p = dir.path().join(format!("{dt:?}.safetensors"));
+        candle_core::safetensors::save(&half, &p).unwrap();
+        let net = GeometryNet::load(&p, &cfg, DType::F32, &Device::Cpu).unwrap();
+        let out = net.forward_batch(&images).unwrap();
+        // Rounding the weights to 8 (bf16) or 11 (f16) bits moves the outputs a little, not much.
+        let tol = if dt == DType::F16 { 0.05 } else { 0.5 };
+        let d = check(
+            &format!("{dt:?} depth"),
+            &out.depth,
+            &reference.depth,
+            tol,
+            0.1,
+        );
+        assert!(d > 0.0, "{dt:?} weights were really rounded");
+    }
+}
+
+#[test]
+fn pos_embed_resize_matches_every_target_grid() {
+    let j: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture_dir().join("pos_embed_resize.json")).unwrap(),
+    )
+    .unwrap();
+    let t = tensors("pos_embed_resize");
+    let input = t["input.pos_embed"].clone();
+    let c = input.dim(2).unwrap();
+    let g = j["source_grid"][0].as_u64().unwrap() as usize;
+    let dev = Device::Cpu;
+    let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).unwrap();
+    let tk = Tokenizer {
+        patch_weight: z(&[c, 3, 14, 14]),
+        patch_bias: z(&[c]),
+        cls_token: z(&[1, 1, c]),
+        pos_embed: input.clone(),
+        register_tokens: z(&[1, 4, c]),
+        mask_token: z(&[1, c]),
+        blocks: vec![],
+        norm: nemosplat_model::ops::LayerNorm {
+            weight: None,
+            bias: None,
+            eps: 1e-6,
+        },
+        patch: 14,
+        grid: g,
+    };
+    let targets = j["targets"].as_object().unwrap();
+    assert!(!targets.is_empty(), "no target grid in the fixture");
+    let max = input
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64;
+    for name in targets.keys() {
+        let (h, w) = name.split_once('x').unwrap();
+        let (h, w): (usize, usize) = (h.parse().unwrap(), w.parse().unwrap());
+        let got = tk.pos_embed_for(h, w).unwrap();
+        check(
+            &format!("pos_embed {name}"),
+            &got,
+            &t[&format!("output.pos_embed_{name}")],
+            2e-5 * max,
+            0.0,
+        );
+    }
+}
