@@ -121,6 +121,16 @@ impl Attention {
         })
     }
 
+    /// Every parameter tensor.
+    pub fn tensors_mut(&mut self) -> Vec<&mut Tensor> {
+        let mut v = self.qkv.tensors_mut();
+        v.extend(self.proj.tensors_mut());
+        for n in [&mut self.q_norm, &mut self.k_norm].into_iter().flatten() {
+            v.extend(n.tensors_mut());
+        }
+        v
+    }
+
     /// `x: [B, N, C]` -> q, k, v `[B, H, N, hd]` with qk-norm and RoPE applied.
     pub fn qkv(&self, x: &Tensor, rope: Option<&Rope>) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, n, c) = x.dims3()?;
@@ -219,6 +229,17 @@ impl Block {
             },
             ls2: vb.pp("ls2").get("gamma", &[dim])?,
         })
+    }
+
+    /// Every parameter tensor.
+    pub fn tensors_mut(&mut self) -> Vec<&mut Tensor> {
+        let mut v = self.norm1.tensors_mut();
+        v.extend(self.attn.tensors_mut());
+        v.push(&mut self.ls1);
+        v.extend(self.norm2.tensors_mut());
+        v.extend(self.mlp.tensors_mut());
+        v.push(&mut self.ls2);
+        v
     }
 
     fn mlp_branch(&self, x: &Tensor) -> Result<Tensor> {

@@ -86,7 +86,12 @@ impl GeometryNet {
     fn check_images(&self, images: &Tensor) -> Result<(usize, usize)> {
         let dims = images.dims();
         let p = self.config.patch_size;
-        if dims.len() != 5 || dims[2] != 3 || dims[3] % p != 0 || dims[4] % p != 0 || dims[1] == 0 {
+        if dims.len() != 5
+            || dims[2] != 3
+            || !dims[3].is_multiple_of(p)
+            || !dims[4].is_multiple_of(p)
+            || dims[1] == 0
+        {
             return Err(ModelError::Shape {
                 what: "images",
                 expected: format!("[B, S >= 1, 3, H, W] with H, W multiples of {p}"),

@@ -20,6 +20,7 @@ pub mod dpt;
 pub mod error;
 pub mod geometry;
 pub mod interp;
+pub mod lora;
 pub mod ops;
 pub mod pose;
 pub mod tokenizer;

@@ -11,6 +11,8 @@ use candle_core::{DType, Tensor, D};
 pub struct Linear {
     pub wt: Tensor,
     pub bias: Option<Tensor>,
+    /// A low-rank adapter added to the output (see [`crate::lora`]).
+    pub lora: Option<crate::lora::Lora>,
 }
 
 impl Linear {
@@ -24,7 +26,11 @@ impl Linear {
         } else {
             wt
         };
-        Ok(Linear { wt, bias })
+        Ok(Linear {
+            wt,
+            bias,
+            lora: None,
+        })
     }
 
     /// Input and output widths.
@@ -47,10 +53,23 @@ impl Linear {
                     .reshape(shape)?
             }
         };
-        Ok(match &self.bias {
+        let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
+        };
+        Ok(match &self.lora {
+            Some(l) => (y + l.forward(x)?)?,
+            None => y,
         })
+    }
+
+    /// Every parameter tensor (weight, bias; not the adapter).
+    pub fn tensors_mut(&mut self) -> Vec<&mut Tensor> {
+        let mut v = vec![&mut self.wt];
+        if let Some(b) = &mut self.bias {
+            v.push(b);
+        }
+        v
     }
 }
 
@@ -63,6 +82,11 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
+    /// Its affine parameters.
+    pub fn tensors_mut(&mut self) -> Vec<&mut Tensor> {
+        self.weight.iter_mut().chain(self.bias.iter_mut()).collect()
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
@@ -127,6 +151,13 @@ pub struct Mlp {
 }
 
 impl Mlp {
+    /// `fc1` and `fc2` parameters.
+    pub fn tensors_mut(&mut self) -> Vec<&mut Tensor> {
+        let mut v = self.fc1.tensors_mut();
+        v.extend(self.fc2.tensors_mut());
+        v
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
     }

@@ -106,7 +106,7 @@ impl Tokenizer {
     pub fn block_input(&self, x: &Tensor) -> Result<Tensor> {
         let (n, ch, hh, ww) = x.dims4()?;
         let p = self.patch;
-        if ch != 3 || hh % p != 0 || ww % p != 0 || hh == 0 || ww == 0 {
+        if ch != 3 || !hh.is_multiple_of(p) || !ww.is_multiple_of(p) || hh == 0 || ww == 0 {
             return Err(ModelError::Shape {
                 what: "images",
                 expected: format!("[N, 3, H, W] with H and W multiples of {p}"),

@@ -1,6 +1,6 @@
 //! Shared helpers of the StreamVGGT parity tests: fixture discovery, the configuration of a case
 //! from its json, tensor comparison.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
 use candle_core::{DType, Device, Tensor};
 use nemosplat_model::config::{CameraHeadConfig, DptConfig, GeometryConfig, TokenizerConfig};

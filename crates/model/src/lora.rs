@@ -1,0 +1,170 @@
+//! LoRA adapters (Hu et al. 2021) on the backbone's attention and MLP linears, as the paper's
+//! stage 2 trains it ("the visual backbone is frozen and LoRA is applied"): `y = W x + b +
+//! (alpha / r) B A x` with `A: [r, in]` drawn from a seeded uniform (Kaiming, as `peft`) and
+//! `B: [out, r] = 0`, so an attached adapter starts as the identity change.
+
+use crate::aggregator::Aggregator;
+use crate::block::Block;
+use crate::Result;
+use candle_core::{Tensor, Var};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// The adapter of one linear layer.
+#[derive(Clone, Debug)]
+pub struct Lora {
+    pub a: Var,
+    pub b: Var,
+    pub scale: f64,
+}
+
+impl Lora {
+    /// `(alpha / r) (x A^T) B^T` for `x: [..., in]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let input = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let h = x.reshape((rows, input))?.matmul(&self.a.as_tensor().t()?)?;
+        let y = (h.matmul(&self.b.as_tensor().t()?)? * self.scale)?;
+        let mut shape = dims[..dims.len() - 1].to_vec();
+        shape.push(self.b.dim(0)?);
+        Ok(y.reshape(shape)?)
+    }
+}
+
+/// Which linears of a block get an adapter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoraTarget {
+    Qkv,
+    Proj,
+    Fc1,
+    Fc2,
+}
+
+/// Where and how big.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoraConfig {
+    pub rank: usize,
+    pub alpha: f64,
+    pub targets: Vec<LoraTarget>,
+    /// Aggregator layers (frame and global block of each); `None`: all.
+    pub layers: Option<Vec<usize>>,
+    pub seed: u64,
+}
+
+impl Default for LoraConfig {
+    /// Rank 8, alpha 16, every attention and MLP linear of every layer.
+    fn default() -> Self {
+        LoraConfig {
+            rank: 8,
+            alpha: 16.0,
+            targets: vec![
+                LoraTarget::Qkv,
+                LoraTarget::Proj,
+                LoraTarget::Fc1,
+                LoraTarget::Fc2,
+            ],
+            layers: None,
+            seed: 0,
+        }
+    }
+}
+
+fn adapter(
+    l: &mut crate::ops::Linear,
+    cfg: &LoraConfig,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<Var> {
+    let (input, output) = l.dims()?;
+    let dev = l.wt.device().clone();
+    // kaiming_uniform_(a = sqrt(5)): bound = sqrt(6 / ((1 + 5) fan_in)).
+    let bound = 1.0 / (input as f64).sqrt();
+    let a: Vec<f32> = (0..cfg.rank * input)
+        .map(|_| rng.gen_range(-bound..bound) as f32)
+        .collect();
+    let a =
+        Var::from_tensor(&Tensor::from_vec(a, (cfg.rank, input), &dev)?.to_dtype(l.wt.dtype())?)?;
+    let b = Var::zeros((output, cfg.rank), l.wt.dtype(), &dev)?;
+    l.lora = Some(Lora {
+        a: a.clone(),
+        b: b.clone(),
+        scale: cfg.alpha / cfg.rank as f64,
+    });
+    Ok(b)
+}
+
+fn attach_block(
+    b: &mut Block,
+    cfg: &LoraConfig,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    out: &mut Vec<Var>,
+) -> Result<()> {
+    for t in &cfg.targets {
+        let l = match t {
+            LoraTarget::Qkv => &mut b.attn.qkv,
+            LoraTarget::Proj => &mut b.attn.proj,
+            LoraTarget::Fc1 => &mut b.mlp.fc1,
+            LoraTarget::Fc2 => &mut b.mlp.fc2,
+        };
+        let bvar = adapter(l, cfg, rng)?;
+        if let Some(lo) = &l.lora {
+            out.push(lo.a.clone());
+        }
+        out.push(bvar);
+    }
+    Ok(())
+}
+
+/// Attaches adapters to the aggregator's blocks; returns the adapter variables (A and B), the
+/// only tensors to train in stage 2.
+pub fn attach(agg: &mut Aggregator, cfg: &LoraConfig) -> Result<Vec<Var>> {
+    if cfg.rank == 0 {
+        return Err(crate::ModelError::Invalid(
+            "LoRA rank must be at least 1".into(),
+        ));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut vars = Vec::new();
+    let depth = agg.frame_blocks.len();
+    let layers: Vec<usize> = cfg.layers.clone().unwrap_or_else(|| (0..depth).collect());
+    for &i in &layers {
+        if i >= depth {
+            return Err(crate::ModelError::Invalid(format!(
+                "LoRA layer {i} >= depth {depth}"
+            )));
+        }
+        attach_block(&mut agg.frame_blocks[i], cfg, &mut rng, &mut vars)?;
+        attach_block(&mut agg.global_blocks[i], cfg, &mut rng, &mut vars)?;
+    }
+    Ok(vars)
+}
+
+/// Detaches every backbone parameter (tokenizer and aggregator) from the graph: they receive no
+/// gradient (the frozen backbone of stage 2). Adapters are untouched.
+pub fn freeze_backbone(agg: &mut Aggregator) {
+    let mut ts: Vec<&mut Tensor> = vec![&mut agg.camera_token, &mut agg.register_token];
+    for b in agg
+        .frame_blocks
+        .iter_mut()
+        .chain(agg.global_blocks.iter_mut())
+    {
+        ts.extend(b.tensors_mut());
+    }
+    let tk = &mut agg.tokenizer;
+    ts.extend([
+        &mut tk.patch_weight,
+        &mut tk.patch_bias,
+        &mut tk.cls_token,
+        &mut tk.pos_embed,
+        &mut tk.register_tokens,
+        &mut tk.mask_token,
+    ]);
+    for b in tk.blocks.iter_mut() {
+        ts.extend(b.tensors_mut());
+    }
+    ts.extend(tk.norm.tensors_mut());
+    for t in ts {
+        *t = t.detach();
+    }
+}
