@@ -23,6 +23,7 @@ pub mod interp;
 pub mod lora;
 pub mod ops;
 pub mod pose;
+pub mod preprocess;
 pub mod tokenizer;
 
 pub use aggregator::CachePolicy;
