@@ -20,6 +20,8 @@ pub enum BenchCommand {
     Render(BenchRenderArgs),
     /// Write the benchmark scene (and a camera for it) so other tools can render the same input.
     Scene(BenchSceneArgs),
+    /// The geometry estimator (random weights): time per frame and memory.
+    Model(crate::bench_model::BenchModelArgs),
 }
 
 /// Arguments of `nemosplat bench scene`.
@@ -157,6 +159,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     let a = match cmd {
         BenchCommand::Render(a) => a,
         BenchCommand::Scene(s) => return write_scene(s),
+        BenchCommand::Model(m) => return crate::bench_model::run(m),
     };
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();

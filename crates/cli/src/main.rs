@@ -4,6 +4,8 @@
 
 mod alloc;
 mod bench;
+mod bench_model;
+mod convert_cmd;
 mod eval_cmd;
 mod progress;
 mod quality_cmd;
@@ -33,6 +35,8 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
     Quality(quality_cmd::QualityArgs),
+    /// Convert a PyTorch checkpoint (StreamVGGT .pth) to safetensors, without Python.
+    Convert(convert_cmd::ConvertArgs),
     /// Score predictions against ground truth (ATE, PSNR, SSIM, LPIPS; metrics.json, table.md).
     Eval(eval_cmd::EvalArgs),
     /// Synthesise an underwater sequence with full ground truth (dataset format).
@@ -70,5 +74,6 @@ fn run() -> Result<()> {
         Command::Quality(q) => quality_cmd::run(q),
         Command::Synth(s) => synth_cmd::run(s),
         Command::Eval(e) => eval_cmd::run(e),
+        Command::Convert(c) => convert_cmd::run(c),
     }
 }

@@ -172,3 +172,67 @@ impl<'a> Vb<'a> {
         self.src.get(&self.key(name), shape)
     }
 }
+
+/// Random weights for benchmarks and tests without a checkpoint: deterministic per key and seed;
+/// matrices uniform with variance `1 / fan_in`, norms 1, biases 0, LayerScale 0.1, tokens small.
+#[derive(Debug)]
+pub struct RandomInit {
+    pub seed: u64,
+    pub dtype: DType,
+    pub device: Device,
+}
+
+impl Source for RandomInit {
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        use rand::{Rng, SeedableRng};
+        let n: usize = shape.iter().product();
+        let h = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x1000_0000_01b3)
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ h);
+        let last = key.rsplit('.').next().unwrap_or("");
+        let v: Vec<f32> = if shape.len() == 1 && last == "weight" {
+            vec![1.0; n]
+        } else if shape.len() == 1 && last == "bias" {
+            vec![0.0; n]
+        } else if last == "gamma" {
+            vec![0.1; n]
+        } else if shape.len() >= 2 && (last == "weight") {
+            let fan_in: usize = shape[1..].iter().product();
+            let a = (3.0 / fan_in.max(1) as f32).sqrt();
+            (0..n).map(|_| rng.gen_range(-a..a)).collect()
+        } else {
+            (0..n).map(|_| rng.gen_range(-0.05f32..0.05)).collect()
+        };
+        Ok(Tensor::from_vec(v, shape, &self.device)?.to_dtype(self.dtype)?)
+    }
+}
+
+/// Reads the tensors of a PyTorch checkpoint (`torch.save` zip, read by candle's unpickler; no
+/// Python needed). The state dict may be the top-level object or under `model` / `state_dict`;
+/// a DistributedDataParallel `module.` prefix is removed.
+pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let err = |msg: String| ModelError::Checkpoint {
+        path: path.display().to_string(),
+        msg,
+    };
+    let mut last = String::from("no tensors found");
+    for key in [None, Some("model"), Some("state_dict")] {
+        match candle_core::pickle::read_all_with_key(path, key) {
+            Ok(v) if !v.is_empty() => {
+                return Ok(v
+                    .into_iter()
+                    .map(|(k, t)| {
+                        (
+                            k.strip_prefix("module.").map(str::to_string).unwrap_or(k),
+                            t,
+                        )
+                    })
+                    .collect());
+            }
+            Ok(_) => {}
+            Err(e) => last = e.to_string(),
+        }
+    }
+    Err(err(format!("cannot read a PyTorch state dict: {last}")))
+}

@@ -3,8 +3,10 @@
 //! - `tiny`: the parity-fixture size (`shared/fixtures/streamvggt/README.md`).
 //! - `small`: what we can train on 2 CPU cores: a 4-block, 192-wide DINOv2-style tokenizer and a
 //!   6-layer, 192-wide alternating aggregator (3 heads of 64, so attention stays matmul-bound),
-//!   on 224-pixel-wide inputs (16 patches): a frame costs ~1/150 of `full` and the whole
-//!   geometry net is ~7 M parameters, which the 2-hour training budget can move.
+//!   a 64-feature DPT head, on 224-pixel-wide inputs (16 x 12 patches): 12.8 M parameters and
+//!   0.3 s per frame forward on this machine, about 1/110 of `full` (`nemosplat bench model`),
+//!   which a 2-hour training budget can move. The width matches ViT-Ti so a distilled DINOv2
+//!   tokenizer could be dropped in.
 //! - `full`: StreamVGGT (DINOv2 ViT-L/14 with 4 registers, width 1024, 24 alternating layers,
 //!   16 heads), loading the public checkpoint.
 

@@ -42,33 +42,67 @@ fn round_half_even(x: f64) -> f64 {
 }
 
 /// The model-input size for an original `height x width` image at model width `target`.
-pub fn input_size(height: usize, width: usize, target: usize, patch: usize) -> (usize, usize, usize) {
-    let h = round_half_even(height as f64 * (target as f64 / width as f64) / patch as f64) as usize * patch;
+pub fn input_size(
+    height: usize,
+    width: usize,
+    target: usize,
+    patch: usize,
+) -> (usize, usize, usize) {
+    let h = round_half_even(height as f64 * (target as f64 / width as f64) / patch as f64) as usize
+        * patch;
     let h = h.max(patch);
     let crop = if h > target { (h - target) / 2 } else { 0 };
     (h, h.min(target).max(patch), crop)
 }
 
 /// Resizes frames `rgb[i]: [H, W, 3]` (f32 in [0, 1], one size) to `[S, 3, H', W']`.
-pub fn preprocess(frames: &[&[f32]], height: usize, width: usize, target: usize, patch: usize, dev: &Device) -> Result<(Tensor, Preprocessed)> {
+pub fn preprocess(
+    frames: &[&[f32]],
+    height: usize,
+    width: usize,
+    target: usize,
+    patch: usize,
+    dev: &Device,
+) -> Result<(Tensor, Preprocessed)> {
     if frames.is_empty() {
         return Err(ModelError::Invalid("no frames to preprocess".into()));
     }
-    if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != 3 * height * width) {
+    if let Some((i, f)) = frames
+        .iter()
+        .enumerate()
+        .find(|(_, f)| f.len() != 3 * height * width)
+    {
         return Err(ModelError::Shape {
             what: "frame",
-            expected: format!("{height}x{width}x3 = {} values (frame 0's size)", 3 * height * width),
+            expected: format!(
+                "{height}x{width}x3 = {} values (frame 0's size)",
+                3 * height * width
+            ),
             got: format!("{} values in frame {i}", f.len()),
         });
     }
     let (h_res, h_out, crop) = input_size(height, width, target, patch);
-    let ry = matrix(&bicubic_antialias(height, h_res), h_res, height, DType::F32, dev)?;
-    let rx = matrix(&bicubic_antialias(width, target), target, width, DType::F32, dev)?;
+    let ry = matrix(
+        &bicubic_antialias(height, h_res),
+        h_res,
+        height,
+        DType::F32,
+        dev,
+    )?;
+    let rx = matrix(
+        &bicubic_antialias(width, target),
+        target,
+        width,
+        DType::F32,
+        dev,
+    )?;
     let mut all = Vec::with_capacity(frames.len() * 3 * height * width);
     for f in frames {
         all.extend_from_slice(f);
     }
-    let x = Tensor::from_vec(all, (frames.len(), height, width, 3), dev)?.permute((0, 3, 1, 2))?.contiguous()?;
+    let x = Tensor::from_vec(all, (frames.len(), height, width, 3), dev)?
+        .permute((0, 3, 1, 2))?
+        .contiguous()?;
     let y = resize(&x, &ry, &rx)?.clamp(0f32, 1f32)?;
     let y = y.narrow(2, crop, h_out)?.contiguous()?;
     Ok((

@@ -217,7 +217,11 @@ fn preprocessing_sizes_resampling_and_intrinsics_mapping() {
     // StreamVGGT's rounding: 640x480 -> 518x392; 1920x1080 -> 518x294; portrait is cropped.
     assert_eq!(input_size(480, 640, 518, 14), (392, 392, 0), "4:3");
     assert_eq!(input_size(1080, 1920, 518, 14), (294, 294, 0), "16:9");
-    assert_eq!(input_size(1920, 1080, 518, 14), (924, 518, 203), "portrait cropped");
+    assert_eq!(
+        input_size(1920, 1080, 518, 14),
+        (924, 518, 203),
+        "portrait cropped"
+    );
     // round half to even: 28 * 518/ (14 * 2 * 518 / 14 / 28.5) ... a height giving exactly x.5
     let (w, h) = (518usize, 273usize); // 273 / 14 = 19.5 -> 20 (even) -> 280
     assert_eq!(input_size(h, w, 518, 14).0, 280, "half to even");
@@ -226,20 +230,40 @@ fn preprocessing_sizes_resampling_and_intrinsics_mapping() {
     // A constant image stays constant; a horizontal ramp stays monotone.
     let (hh, ww) = (48usize, 64usize);
     let flat = vec![0.25f32; 3 * hh * ww];
-    let ramp: Vec<f32> = (0..hh * ww * 3).map(|i| ((i / 3) % ww) as f32 / ww as f32).collect();
+    let ramp: Vec<f32> = (0..hh * ww * 3)
+        .map(|i| ((i / 3) % ww) as f32 / ww as f32)
+        .collect();
     let (x, info) = preprocess(&[&flat, &ramp], hh, ww, 98, 14, &Device::Cpu).unwrap();
     assert_eq!(x.dims(), [2, 3, 70, 98], "resized to the model width");
     let c: Vec<f32> = x.get(0).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    assert!(c.iter().all(|v| (v - 0.25).abs() < 1e-6), "constant preserved");
-    let row: Vec<f32> = x.get(1).unwrap().get(0).unwrap().get(35).unwrap().to_vec1().unwrap();
+    assert!(
+        c.iter().all(|v| (v - 0.25).abs() < 1e-6),
+        "constant preserved"
+    );
+    let row: Vec<f32> = x
+        .get(1)
+        .unwrap()
+        .get(0)
+        .unwrap()
+        .get(35)
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     assert!(row.windows(2).all(|w| w[1] >= w[0] - 1e-6), "ramp monotone");
     // Intrinsics of the model input map back to the original pixels.
     let k_orig = [50.0, 50.0, 32.0, 24.0];
-    let k_in = [k_orig[0] * info.scale.0, k_orig[1] * info.scale.1, k_orig[2] * info.scale.0, k_orig[3] * info.scale.1];
+    let k_in = [
+        k_orig[0] * info.scale.0,
+        k_orig[1] * info.scale.1,
+        k_orig[2] * info.scale.0,
+        k_orig[3] * info.scale.1,
+    ];
     let back = info.intrinsics_in_original(k_in);
     for (a, b) in back.iter().zip(&k_orig) {
         assert!((a - b).abs() < 1e-9, "intrinsics round trip {back:?}");
     }
-    let bad = preprocess(&[&flat, &flat[..10]], hh, ww, 98, 14, &Device::Cpu).unwrap_err().to_string();
+    let bad = preprocess(&[&flat, &flat[..10]], hh, ww, 98, 14, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(bad.contains("frame 1"), "{bad}");
 }

@@ -1,0 +1,89 @@
+//! `nemosplat convert`: a PyTorch checkpoint written the way `torch.save` writes it (by a
+//! standard-library script, no torch needed) converts to safetensors that load into the `tiny`
+//! configuration and reproduce the fixture's depth; the track head is dropped; junk is refused.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
+
+use candle_core::{DType, Device};
+use nemosplat_model::{GeometryConfig, GeometryNet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn fixtures() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    match std::env::var_os("NEMOSPLAT_FIXTURES") {
+        Some(p) if Path::new(&p).is_absolute() => p.into(),
+        Some(p) => root.join(p),
+        None => root.join("../shared/fixtures"),
+    }
+}
+
+#[test]
+fn pth_converts_and_loads() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = fixtures().join("streamvggt/tiny_batch.safetensors");
+    let pth = tmp.path().join("checkpoints.pth");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/make_pth.py");
+    let st = Command::new("python3")
+        .arg(&script)
+        .arg(&src)
+        .arg(&pth)
+        .args([
+            "weights.",
+            "--nest",
+            "model",
+            "--extra",
+            "track_head.fmap.weight",
+        ])
+        .status()
+        .expect("python3 (standard library only) writes the test checkpoint");
+    assert!(st.success(), "make_pth.py failed");
+    let out = tmp.path().join("ck.safetensors");
+    let run = Command::new(env!("CARGO_BIN_EXE_nemosplat"))
+        .arg("convert")
+        .arg(&pth)
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let msg = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        msg.contains("213 tensors") && msg.contains("1 point/track-head"),
+        "{msg}"
+    );
+    let net = GeometryNet::load(&out, &GeometryConfig::tiny(), DType::F32, &Device::Cpu).unwrap();
+    let t = candle_core::safetensors::load(&src, &Device::Cpu).unwrap();
+    let o = net.forward_batch(&t["input.images"]).unwrap();
+    let d = (o.depth - &t["output.depth"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    let d = d.to_scalar::<f32>().unwrap();
+    assert!(
+        d < 3e-5,
+        "depth from the converted checkpoint: max |diff| {d}"
+    );
+
+    let junk = tmp.path().join("junk.pth");
+    std::fs::write(&junk, b"PK not really").unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_nemosplat"))
+        .arg("convert")
+        .arg(&junk)
+        .arg(tmp.path().join("x.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!run.status.success(), "junk refused");
+    assert!(
+        String::from_utf8_lossy(&run.stderr).contains("junk.pth"),
+        "error names the file"
+    );
+    assert!(
+        !tmp.path().join("x.safetensors").exists(),
+        "nothing written"
+    );
+}
