@@ -150,8 +150,24 @@ pub struct DptHead {
     pub output_conv1: Conv,
     pub output_conv2a: Conv,
     pub output_conv2b: Conv,
+    /// AnySplat's `input_merger`: `relu(conv7x7(image))` added after the final upsample.
+    pub input_merger: Option<Conv>,
     pub layer_idx: [usize; 4],
     pub patch: usize,
+}
+
+/// The sizes of a DPT head.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DptSpec {
+    pub features: usize,
+    pub out_channels: [usize; 4],
+    pub layer_idx: [usize; 4],
+    /// Channels of `output_conv1` (features / 2 in both references).
+    pub head_features_1: usize,
+    pub head_features_2: usize,
+    pub output_dim: usize,
+    /// Whether the head has AnySplat's `input_merger` (7x7 conv on the [0, 1] image).
+    pub input_merger: bool,
 }
 
 /// The UV position embedding `[C, h, w]` (`create_uv_grid` + `position_grid_to_embed`, omega_0
@@ -200,8 +216,22 @@ pub fn uv_embed(c: usize, h: usize, w: usize, aspect: f64, like: &Tensor) -> Res
 impl DptHead {
     /// Loads `depth_head.*` (output 2 channels: depth, confidence).
     pub fn load(vb: &Vb, cfg: &GeometryConfig) -> Result<Self> {
-        let d = 2 * cfg.embed_dim;
         let p = &cfg.dpt;
+        let spec = DptSpec {
+            features: p.features,
+            out_channels: p.out_channels,
+            layer_idx: p.layer_idx,
+            head_features_1: p.features / 2,
+            head_features_2: p.head_features_2,
+            output_dim: 2,
+            input_merger: false,
+        };
+        Self::load_spec(vb, 2 * cfg.embed_dim, &spec, cfg.patch_size)
+    }
+
+    /// Loads a DPT head of any size reading `dim_in`-wide tokens.
+    pub fn load_spec(vb: &Vb, dim_in: usize, p: &DptSpec, patch: usize) -> Result<Self> {
+        let d = dim_in;
         let oc = p.out_channels;
         let f = p.features;
         let projects = (0..4)
@@ -239,16 +269,30 @@ impl DptHead {
         let refine = (0..4)
             .map(|i| Fusion::load(&sc.pp(format!("refinenet{}", i + 1)), f, i != 3))
             .collect::<Result<Vec<_>>>()?;
+        let h1 = p.head_features_1;
+        let input_merger = if p.input_merger {
+            Some(Conv::load(
+                &vb.pp("input_merger").pp(0),
+                3,
+                h1,
+                7,
+                1,
+                3,
+                true,
+            )?)
+        } else {
+            None
+        };
         Ok(DptHead {
             norm: layer_norm(&vb.pp("norm"), d, 1e-5)?,
             projects,
             resize,
             layer_rn,
             refine,
-            output_conv1: Conv::load(&sc.pp("output_conv1"), f, f / 2, 3, 1, 1, true)?,
+            output_conv1: Conv::load(&sc.pp("output_conv1"), f, h1, 3, 1, 1, true)?,
             output_conv2a: Conv::load(
                 &sc.pp("output_conv2").pp(0),
-                f / 2,
+                h1,
                 p.head_features_2,
                 3,
                 1,
@@ -258,14 +302,15 @@ impl DptHead {
             output_conv2b: Conv::load(
                 &sc.pp("output_conv2").pp(2),
                 p.head_features_2,
-                2,
+                p.output_dim,
                 1,
                 1,
                 0,
                 true,
             )?,
+            input_merger,
             layer_idx: p.layer_idx,
-            patch: cfg.patch_size,
+            patch,
         })
     }
 
@@ -297,8 +342,15 @@ impl DptHead {
         Ok(out)
     }
 
-    /// Raw 2-channel output `[BS, 2, H, W]` from the four feature maps.
-    pub fn fuse(&self, feats: &[Tensor], img_h: usize, img_w: usize) -> Result<Tensor> {
+    /// Raw output `[BS, output_dim, H, W]` from the four feature maps; `images: [BS, 3, H, W]`
+    /// in [0, 1] feed the input merger when the head has one.
+    pub fn fuse(
+        &self,
+        feats: &[Tensor],
+        img_h: usize,
+        img_w: usize,
+        images: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let rn: Vec<Tensor> = feats
             .iter()
             .zip(&self.layer_rn)
@@ -317,7 +369,13 @@ impl DptHead {
             img_h / self.patch * self.patch,
             img_w / self.patch * self.patch,
         );
-        let o = bilinear_resize(&o, h, w)?;
+        let mut o = bilinear_resize(&o, h, w)?;
+        if let Some(m) = &self.input_merger {
+            let img = images.ok_or_else(|| {
+                crate::ModelError::Invalid("this DPT head needs the images".into())
+            })?;
+            o = (o + m.forward(img)?.relu()?)?;
+        }
         let c = o.dim(1)?;
         let o =
             o.broadcast_add(&uv_embed(c, h, w, img_w as f64 / img_h as f64, &o)?.unsqueeze(0)?)?;
@@ -334,7 +392,12 @@ impl DptHead {
         img_w: usize,
     ) -> Result<(Tensor, Tensor)> {
         let (b, s) = (tokens[0].dim(0)?, tokens[0].dim(1)?);
-        let raw = self.fuse(&self.features(tokens, start, img_h, img_w)?, img_h, img_w)?;
+        let raw = self.fuse(
+            &self.features(tokens, start, img_h, img_w)?,
+            img_h,
+            img_w,
+            None,
+        )?;
         let (_, _, h, w) = raw.dims4()?;
         let depth = raw
             .narrow(1, 0, 1)?

@@ -18,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dpt;
 pub mod error;
+pub mod gaussian_head;
 pub mod geometry;
 pub mod interp;
 pub mod lora;

@@ -195,7 +195,7 @@ fn batch_cases_match_stage_by_stage_and_end_to_end() {
         let stored_feats: Vec<Tensor> = (0..4)
             .map(|i| g(&format!("inter.depth_head.resize_layers.{i}.output")))
             .collect();
-        let raw = dh.fuse(&stored_feats, hh, ww).unwrap();
+        let raw = dh.fuse(&stored_feats, hh, ww, None).unwrap();
         check(
             "depth_head.output_conv2",
             &raw,
