@@ -1,0 +1,205 @@
+//! Activated Gaussians from the head's raw channels (AnySplat `UnifiedGaussianAdapter` and
+//! `map_pdf_to_opacity`, `shared/fixtures/anysplat/README.md`), and their conversion to the
+//! rasterizer's raw parameters.
+//!
+//! Raw layout per Gaussian (83 channels for SH degree 4, the confidence channel removed):
+//! `[opacity logit, 3 scale, 4 rotation xyzw, 3 * (d+1)^2 SH channel-major]`.
+//! - opacity: `sigmoid`, then `0.5 (1 - (1 - p)^e + p^(1/e))` with `e = 2^exponent`
+//!   (AnySplat anneals the exponent; 0 at inference gives `p`);
+//! - scale: `min(0.001 softplus(x), 0.3)`;
+//! - rotation: `q / (|q| + 1e-8)`, xyzw;
+//! - SH: `(3, K)` channel-major times `1` for degree 0 and `0.1 * 0.25^l` for degree `l >= 1`.
+
+use crate::{check_len, Result, SceneError};
+use nemosplat_splat::Gaussians;
+
+/// Activated Gaussians, AnySplat layout.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianSet {
+    /// `[N, 3]`.
+    pub means: Vec<f32>,
+    /// `[N]` in (0, 1).
+    pub opacities: Vec<f32>,
+    /// `[N, 3]` standard deviations.
+    pub scales: Vec<f32>,
+    /// `[N, 4]` unit quaternions, xyzw.
+    pub rotations_xyzw: Vec<f32>,
+    /// `[N, 3, K]` SH, channel-major.
+    pub harmonics: Vec<f32>,
+    pub sh_degree: usize,
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// torch's softplus (beta 1, threshold 20).
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+/// The SH mask of coefficient `k`.
+fn sh_mask(k: usize) -> f32 {
+    let l = (k as f64).sqrt().floor() as i32;
+    if l == 0 {
+        1.0
+    } else {
+        0.1 * 0.25f32.powi(l)
+    }
+}
+
+/// Number of raw channels per Gaussian (without the confidence) for an SH degree.
+pub fn raw_channels(sh_degree: usize) -> usize {
+    1 + 7 + 3 * (sh_degree + 1) * (sh_degree + 1)
+}
+
+impl GaussianSet {
+    /// Number of Gaussians.
+    pub fn len(&self) -> usize {
+        self.opacities.len()
+    }
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.opacities.is_empty()
+    }
+
+    /// Activates `raw: [N, raw_channels(d)]` at `means: [N, 3]` (opacity exponent `exponent`,
+    /// 0 at inference).
+    pub fn activate(means: &[f32], raw: &[f32], sh_degree: usize, exponent: f32) -> Result<Self> {
+        let c = raw_channels(sh_degree);
+        let n = means.len() / 3;
+        check_len("means [N, 3]", means.len(), 3 * n)?;
+        check_len("raw [N, C]", raw.len(), c * n)?;
+        let k = (sh_degree + 1) * (sh_degree + 1);
+        let e = 2f32.powf(exponent);
+        let mut s = GaussianSet {
+            means: means.to_vec(),
+            sh_degree,
+            ..Default::default()
+        };
+        for g in raw.chunks_exact(c) {
+            let p = sigmoid(g[0]);
+            s.opacities
+                .push(0.5 * (1.0 - (1.0 - p).powf(e) + p.powf(1.0 / e)));
+            for i in 0..3 {
+                s.scales.push((0.001 * softplus(g[1 + i])).min(0.3));
+            }
+            let q = &g[4..8];
+            let nq = (q.iter().map(|v| v * v).sum::<f32>()).sqrt() + 1e-8;
+            s.rotations_xyzw.extend(q.iter().map(|v| v / nq));
+            for ch in 0..3 {
+                for j in 0..k {
+                    s.harmonics.push(g[8 + ch * k + j] * sh_mask(j));
+                }
+            }
+        }
+        Ok(s)
+    }
+
+    /// Covariances `[N, 3, 3] = R S S^T R^T` (R from xyzw with `2 / (|q|^2 + 1e-8)`).
+    pub fn covariances(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(9 * self.len());
+        for (q, s) in self
+            .rotations_xyzw
+            .chunks_exact(4)
+            .zip(self.scales.chunks_exact(3))
+        {
+            let (i, j, k, r) = (q[0], q[1], q[2], q[3]);
+            let two_s = 2.0 / (i * i + j * j + k * k + r * r + 1e-8);
+            let m = [
+                [
+                    1.0 - two_s * (j * j + k * k),
+                    two_s * (i * j - k * r),
+                    two_s * (i * k + j * r),
+                ],
+                [
+                    two_s * (i * j + k * r),
+                    1.0 - two_s * (i * i + k * k),
+                    two_s * (j * k - i * r),
+                ],
+                [
+                    two_s * (i * k - j * r),
+                    two_s * (j * k + i * r),
+                    1.0 - two_s * (i * i + j * j),
+                ],
+            ];
+            for a in 0..3 {
+                for b in 0..3 {
+                    out.push((0..3).map(|c| m[a][c] * s[c] * s[c] * m[b][c]).sum());
+                }
+            }
+        }
+        out
+    }
+
+    /// Appends another set of the same SH degree.
+    pub fn extend(&mut self, o: &GaussianSet) -> Result<()> {
+        if self.is_empty() {
+            self.sh_degree = o.sh_degree;
+        } else if o.sh_degree != self.sh_degree {
+            return Err(SceneError::Invalid(format!(
+                "SH degree {} and {} cannot be merged",
+                self.sh_degree, o.sh_degree
+            )));
+        }
+        self.means.extend_from_slice(&o.means);
+        self.opacities.extend_from_slice(&o.opacities);
+        self.scales.extend_from_slice(&o.scales);
+        self.rotations_xyzw.extend_from_slice(&o.rotations_xyzw);
+        self.harmonics.extend_from_slice(&o.harmonics);
+        Ok(())
+    }
+
+    /// The Gaussians with indices `keep`.
+    pub fn select(&self, keep: &[usize]) -> GaussianSet {
+        let k = (self.sh_degree + 1) * (self.sh_degree + 1);
+        let mut s = GaussianSet {
+            sh_degree: self.sh_degree,
+            ..Default::default()
+        };
+        for &i in keep {
+            s.means.extend_from_slice(&self.means[3 * i..3 * i + 3]);
+            s.opacities.push(self.opacities[i]);
+            s.scales.extend_from_slice(&self.scales[3 * i..3 * i + 3]);
+            s.rotations_xyzw
+                .extend_from_slice(&self.rotations_xyzw[4 * i..4 * i + 4]);
+            s.harmonics
+                .extend_from_slice(&self.harmonics[3 * k * i..3 * k * (i + 1)]);
+        }
+        s
+    }
+
+    /// The rasterizer's raw parameters: quaternion wxyz, log scales, opacity logits, SH
+    /// `[N, K, 3]` basis-major (opacities are clamped to `[1e-6, 1 - 1e-6]` so logits are
+    /// finite).
+    pub fn to_splat(&self) -> Gaussians<f32> {
+        let k = (self.sh_degree + 1) * (self.sh_degree + 1);
+        let mut g = Gaussians::empty(self.sh_degree);
+        g.means = self.means.clone();
+        for q in self.rotations_xyzw.chunks_exact(4) {
+            g.quats_wxyz.extend_from_slice(&[q[3], q[0], q[1], q[2]]);
+        }
+        g.log_scales = self.scales.iter().map(|s| s.max(1e-12).ln()).collect();
+        g.opacity_logits = self
+            .opacities
+            .iter()
+            .map(|&o| {
+                let o = o.clamp(1e-6, 1.0 - 1e-6);
+                (o / (1.0 - o)).ln()
+            })
+            .collect();
+        g.sh = Vec::with_capacity(3 * k * self.len());
+        for h in self.harmonics.chunks_exact(3 * k) {
+            for j in 0..k {
+                for c in 0..3 {
+                    g.sh.push(h[c * k + j]);
+                }
+            }
+        }
+        g
+    }
+}

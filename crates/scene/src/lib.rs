@@ -1,0 +1,48 @@
+//! `nemosplat-scene`: from per-pixel predictions to the 4D scene of the paper's Problem
+//! Formulation — per-pixel Gaussians unprojected from depth and pose ([`unproject`]), activated
+//! as AnySplat's `UnifiedGaussianAdapter` ([`gaussian`]), split by the dynamic mask into one
+//! static set and per-frame dynamic sets ([`partition`]), the static set fused across frames
+//! by voxels ([`voxel`], AnySplat's `voxelizaton_with_fusion`), and the 4D scene that renders any
+//! frame or novel pose with or without water ([`scene4d`]). Plain Rust over `f32` slices; the
+//! numbers follow `shared/fixtures/anysplat/README.md`.
+//!
+//! What it does not do: predict anything (that is `nemosplat-model`), or train.
+
+pub mod gaussian;
+pub mod partition;
+pub mod scene4d;
+pub mod unproject;
+pub mod voxel;
+
+/// Errors of the scene crate.
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    #[error("shape mismatch in `{what}`: expected {expected}, got {got}")]
+    Shape {
+        what: &'static str,
+        expected: String,
+        got: String,
+    },
+    #[error("{0}")]
+    Invalid(String),
+    #[error("rasterizer: {0}")]
+    Splat(#[from] nemosplat_splat::SplatError),
+    #[error("medium: {0}")]
+    Medium(#[from] nemosplat_medium::MediumError),
+    #[error("{path}: {msg}")]
+    File { path: String, msg: String },
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, SceneError>;
+
+pub(crate) fn check_len(what: &'static str, got: usize, want: usize) -> Result<()> {
+    if got != want {
+        return Err(SceneError::Shape {
+            what,
+            expected: format!("{want} values"),
+            got: format!("{got} values"),
+        });
+    }
+    Ok(())
+}

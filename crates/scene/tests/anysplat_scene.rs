@@ -1,0 +1,255 @@
+//! Parity of unprojection, voxel fusion and activation with AnySplat on every case of
+//! `$NEMOSPLAT_FIXTURES/anysplat/` (`tiny_gs` from the stored head output and means,
+//! `voxel_synthetic` with exact ties, negative indices and extreme confidences).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
+
+use nemosplat_scene::gaussian::GaussianSet;
+use nemosplat_scene::unproject::{unproject, PixelCentre};
+use nemosplat_scene::voxel::{voxel_indices, voxelize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+fn fixtures() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let base: PathBuf = match std::env::var_os("NEMOSPLAT_FIXTURES") {
+        Some(p) if Path::new(&p).is_absolute() => p.into(),
+        Some(p) => root.join(p),
+        None => root.join("../shared/fixtures"),
+    };
+    base.join("anysplat")
+}
+
+/// A tensor as (shape, f32 values) or i32 values.
+struct St(HashMap<String, (Vec<usize>, Vec<u8>, safetensors::Dtype)>);
+
+impl St {
+    fn open(p: &Path) -> St {
+        let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        St(st
+            .tensors()
+            .into_iter()
+            .map(|(k, v)| (k, (v.shape().to_vec(), v.data().to_vec(), v.dtype())))
+            .collect())
+    }
+    fn f(&self, k: &str) -> Vec<f32> {
+        let (_, b, d) = self.0.get(k).unwrap_or_else(|| panic!("no tensor {k}"));
+        assert_eq!(*d, safetensors::Dtype::F32, "{k} dtype");
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+    fn i(&self, k: &str) -> Vec<i32> {
+        let (_, b, d) = self.0.get(k).unwrap_or_else(|| panic!("no tensor {k}"));
+        assert_eq!(*d, safetensors::Dtype::I32, "{k} dtype");
+        b.chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+    fn shape(&self, k: &str) -> Vec<usize> {
+        self.0[k].0.clone()
+    }
+}
+
+fn check(what: &str, a: &[f32], b: &[f32], atol: f32, rtol: f32) {
+    assert_eq!(a.len(), b.len(), "{what}: length");
+    let mut worst = 0f32;
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        let d = (x - y).abs();
+        worst = worst.max(d);
+        assert!(d <= atol + rtol * y.abs(), "{what}[{i}]: {x} vs {y}");
+    }
+    eprintln!("{what}: max |diff| {worst:.3e}");
+}
+
+fn check_gaussians(st: &St, g: &GaussianSet) {
+    check(
+        "opacities",
+        &g.opacities,
+        &st.f("output.gaussians.opacities"),
+        1e-6,
+        0.0,
+    );
+    check(
+        "scales",
+        &g.scales,
+        &st.f("output.gaussians.scales"),
+        1e-12,
+        1e-5,
+    );
+    check(
+        "rotations",
+        &g.rotations_xyzw,
+        &st.f("output.gaussians.rotations"),
+        1e-5,
+        0.0,
+    );
+    check(
+        "harmonics",
+        &g.harmonics,
+        &st.f("output.gaussians.harmonics"),
+        1e-5,
+        0.0,
+    );
+    check(
+        "covariances",
+        &g.covariances(),
+        &st.f("output.gaussians.covariances"),
+        1e-14,
+        1e-5,
+    );
+}
+
+#[test]
+fn tiny_gs_unprojection_fusion_and_activation() {
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiny_gs.json")).unwrap())
+            .unwrap();
+    let st = St::open(&fixtures().join("tiny_gs.safetensors"));
+    let from = j["inputs_from"]["file"]
+        .as_str()
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap();
+    let inp = St::open(&fixtures().join(from));
+    let map = &j["inputs_from"]["mapping"];
+    let depth = inp.f(map["input.depth"].as_str().unwrap());
+    let ext = inp.f(map["input.extrinsics"].as_str().unwrap());
+    let intr = inp.f(map["input.intrinsics"].as_str().unwrap());
+    let s = inp.shape(map["input.depth"].as_str().unwrap());
+    let (v, h, w) = (s[1], s[2], s[3]);
+    let mut means = Vec::new();
+    for f in 0..v {
+        let e = &ext[12 * f..12 * f + 12];
+        let pose = [
+            [e[0], e[1], e[2], e[3]],
+            [e[4], e[5], e[6], e[7]],
+            [e[8], e[9], e[10], e[11]],
+        ];
+        let k = &intr[9 * f..9 * f + 9];
+        means.extend(
+            unproject(
+                &depth[h * w * f..h * w * (f + 1)],
+                w,
+                h,
+                [k[0], k[4], k[2], k[5]],
+                &pose,
+                PixelCentre::Integer,
+            )
+            .unwrap(),
+        );
+    }
+    check("means", &means, &st.f("output.means"), 1e-6, 0.0);
+
+    // Voxelisation from the stored means (bit-exact input) and raw channels, (v, h, w) order.
+    let stored_means = st.f("output.means");
+    let c = 84;
+    let (mut feats, mut conf) = (Vec::new(), Vec::new());
+    for f in 0..v {
+        let raw = st.f(&format!("output.raw_gs.frame{f}"));
+        for p in 0..h * w {
+            for ch in 0..c - 1 {
+                feats.push(raw[ch * h * w + p]);
+            }
+            conf.push(raw[(c - 1) * h * w + p]);
+        }
+    }
+    let vs = j["config"]["voxel_size_fixture"].as_f64().unwrap() as f32;
+    let vx = voxelize(&stored_means, &feats, &conf, vs).unwrap();
+    let unique: Vec<i32> = vx.unique.iter().flatten().copied().collect();
+    assert_eq!(
+        unique,
+        st.i("inter.voxel.unique_voxels"),
+        "unique voxels, in order"
+    );
+    assert_eq!(
+        vx.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.voxel.inverse_indices"),
+        "inverse"
+    );
+    assert_eq!(
+        vx.counts.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.voxel.counts"),
+        "counts"
+    );
+    check(
+        "voxel means",
+        &vx.means,
+        &st.f("output.voxel.means"),
+        2e-6,
+        0.0,
+    );
+    check(
+        "voxel feats",
+        &vx.feats,
+        &st.f("output.voxel.feats"),
+        5e-6,
+        0.0,
+    );
+    let repo = j["config"]["voxel_size_repo"].as_f64().unwrap() as f32;
+    let vr = voxelize(&stored_means, &feats, &conf, repo).unwrap();
+    assert_eq!(
+        vr.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.voxel_repo_size.inverse_indices"),
+        "repo voxel size, with ties"
+    );
+
+    let g = GaussianSet::activate(
+        &st.f("output.voxel.means"),
+        &st.f("output.voxel.feats"),
+        4,
+        0.0,
+    )
+    .unwrap();
+    check_gaussians(&st, &g);
+}
+
+#[test]
+fn voxel_synthetic_ties_negative_indices_and_extreme_confidences() {
+    let j: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixtures().join("voxel_synthetic.json")).unwrap(),
+    )
+    .unwrap();
+    let st = St::open(&fixtures().join("voxel_synthetic.safetensors"));
+    let vs = j["voxel_size"].as_f64().unwrap() as f32;
+    let pts = st.f("input.points");
+    let idx: Vec<i32> = voxel_indices(&pts, vs).into_iter().flatten().collect();
+    assert_eq!(
+        idx,
+        st.i("inter.voxel_indices"),
+        "round half to even, -0 to 0"
+    );
+    let vx = voxelize(&pts, &st.f("input.feats"), &st.f("input.conf"), vs).unwrap();
+    assert_eq!(
+        vx.unique.iter().flatten().copied().collect::<Vec<_>>(),
+        st.i("inter.unique_voxels"),
+        "lexicographic order"
+    );
+    assert_eq!(
+        vx.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.inverse_indices"),
+        "inverse"
+    );
+    assert_eq!(
+        vx.counts.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.counts"),
+        "counts"
+    );
+    check(
+        "voxel means",
+        &vx.means,
+        &st.f("output.voxel.means"),
+        2e-6,
+        0.0,
+    );
+    check(
+        "voxel feats",
+        &vx.feats,
+        &st.f("output.voxel.feats"),
+        5e-6,
+        0.0,
+    );
+    let g = GaussianSet::activate(&vx.means, &vx.feats, 4, 0.0).unwrap();
+    check_gaussians(&st, &g);
+}
