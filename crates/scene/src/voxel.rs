@@ -40,7 +40,7 @@ pub fn voxelize(points: &[f32], feats: &[f32], conf: &[f32], voxel_size: f32) ->
     if m == 0 {
         return Err(SceneError::Invalid("no points to voxelize".into()));
     }
-    if feats.len() % m != 0 {
+    if !feats.len().is_multiple_of(m) {
         return Err(SceneError::Shape {
             what: "feats [M, F]",
             expected: format!("a multiple of {m}"),
