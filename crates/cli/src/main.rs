@@ -9,6 +9,7 @@ mod convert_cmd;
 mod eval_cmd;
 mod progress;
 mod quality_cmd;
+mod reconstruct_cmd;
 mod render_cmd;
 mod synth_cmd;
 
@@ -35,6 +36,8 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
     Quality(quality_cmd::QualityArgs),
+    /// Reconstruct the 4D scene of a video or image folder (oracle mode: from ground truth).
+    Reconstruct(reconstruct_cmd::ReconstructArgs),
     /// Convert a PyTorch checkpoint (StreamVGGT .pth) to safetensors, without Python.
     Convert(convert_cmd::ConvertArgs),
     /// Score predictions against ground truth (ATE, PSNR, SSIM, LPIPS; metrics.json, table.md).
@@ -75,5 +78,6 @@ fn run() -> Result<()> {
         Command::Synth(s) => synth_cmd::run(s),
         Command::Eval(e) => eval_cmd::run(e),
         Command::Convert(c) => convert_cmd::run(c),
+        Command::Reconstruct(r) => reconstruct_cmd::run(r),
     }
 }

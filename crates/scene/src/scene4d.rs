@@ -1,1 +1,126 @@
+//! The 4D scene (paper, Problem Formulation): one global static set plus a dynamic set per
+//! frame; frame `i` renders the union `G_static ∪ G_dyn,i` to the water-free `J_GS,i`, and the
+//! formation model with the frame's medium gives `I_obs,i`. Any pose renders the static set (a
+//! novel view without the moving objects) or it plus a chosen frame's dynamic set.
+//!
+//! Depth for the formation model is the rendered expected depth where the alpha is at least one
+//! half, and `water_depth` elsewhere (open water), the convention of the synthetic data
+//! (docs/DATASET.md).
 
+use crate::gaussian::GaussianSet;
+use crate::{Result, SceneError};
+use nemosplat_medium::{form, Medium};
+use nemosplat_splat::{render, Camera, RenderSettings};
+
+/// One frame of the scene.
+#[derive(Clone, Debug)]
+pub struct SceneFrame {
+    pub camera: Camera<f32>,
+    pub stamp: f64,
+    /// The frame's water (none: render without water only).
+    pub medium: Option<Medium>,
+}
+
+/// Whether a rendering includes the water.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Water {
+    /// The pristine `J`.
+    Without,
+    /// `J` degraded by the medium (`I_obs`).
+    With,
+}
+
+/// Which Gaussians a rendering uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Content {
+    StaticOnly,
+    /// The static set and frame `i`'s dynamic set.
+    WithDynamicOf(usize),
+}
+
+/// What [`Scene4D::render`] returns, `[H, W, 3]` / `[H, W]`.
+#[derive(Clone, Debug)]
+pub struct Rendered {
+    pub width: usize,
+    pub height: usize,
+    /// `J` (black where nothing is).
+    pub clean: Vec<f32>,
+    /// `I_obs` when rendered with water.
+    pub observed: Option<Vec<f32>>,
+    pub alpha: Vec<f32>,
+    /// Formation-model depth (see the module docs).
+    pub depth: Vec<f32>,
+}
+
+/// The scene.
+#[derive(Clone, Debug)]
+pub struct Scene4D {
+    pub static_set: GaussianSet,
+    pub dynamic: Vec<GaussianSet>,
+    pub frames: Vec<SceneFrame>,
+    pub water_depth: f32,
+}
+
+impl Scene4D {
+    /// Renders `content` from `camera`; with water, `medium` is required.
+    pub fn render(
+        &self,
+        camera: &Camera<f32>,
+        content: Content,
+        water: Water,
+        medium: Option<&Medium>,
+    ) -> Result<Rendered> {
+        let mut set = self.static_set.clone();
+        if let Content::WithDynamicOf(i) = content {
+            let d = self.dynamic.get(i).ok_or_else(|| {
+                SceneError::Invalid(format!("no frame {i} ({} frames)", self.dynamic.len()))
+            })?;
+            set.extend(d)?;
+        }
+        let r = render(&set.to_splat(), camera, &RenderSettings::default())?;
+        let depth: Vec<f32> = r
+            .depth_expected
+            .iter()
+            .zip(&r.alpha)
+            .map(|(&d, &a)| if a >= 0.5 { d } else { self.water_depth })
+            .collect();
+        let observed = match water {
+            Water::Without => None,
+            Water::With => {
+                let m = medium.ok_or_else(|| {
+                    SceneError::Invalid("rendering with water needs a medium".into())
+                })?;
+                Some(form(&r.rgb, &depth, m)?)
+            }
+        };
+        Ok(Rendered {
+            width: camera.width,
+            height: camera.height,
+            clean: r.rgb,
+            observed,
+            alpha: r.alpha,
+            depth,
+        })
+    }
+
+    /// Frame `i` as it was seen: static + its dynamic set, with its own medium when `water`.
+    pub fn render_frame(&self, i: usize, water: Water) -> Result<Rendered> {
+        let f = self.frames.get(i).ok_or_else(|| {
+            SceneError::Invalid(format!("no frame {i} ({} frames)", self.frames.len()))
+        })?;
+        self.render(
+            &f.camera,
+            Content::WithDynamicOf(i),
+            water,
+            f.medium.as_ref(),
+        )
+    }
+
+    /// Number of Gaussians: static and per frame dynamic.
+    pub fn counts(&self) -> (usize, Vec<usize>) {
+        (
+            self.static_set.len(),
+            self.dynamic.iter().map(|d| d.len()).collect(),
+        )
+    }
+}

@@ -405,8 +405,26 @@ fn row(g: &Gaussians<f32>, i: usize) -> Vec<f32> {
 
 /// Encodes Gaussians as an INRIA PLY file.
 pub fn encode_ply(g: &Gaussians<f32>, format: PlyFormat) -> Result<Vec<u8>> {
+    encode_ply_with(g, format, &[])
+}
+
+/// Encodes Gaussians as an INRIA PLY file with extra per-Gaussian float properties appended
+/// after the INRIA ones (e.g. the temporal centre and scale of a 4D file).
+pub fn encode_ply_with(
+    g: &Gaussians<f32>,
+    format: PlyFormat,
+    extra: &[(&str, &[f32])],
+) -> Result<Vec<u8>> {
     g.validate()?;
-    let names = property_names(g.sh_degree);
+    if let Some((name, v)) = extra.iter().find(|(_, v)| v.len() != g.len()) {
+        return Err(SplatError::shape(
+            &format!("extra property {name}"),
+            g.len(),
+            v.len(),
+        ));
+    }
+    let mut names = property_names(g.sh_degree);
+    names.extend(extra.iter().map(|(n, _)| n.to_string()));
     let fmt = match format {
         PlyFormat::Ascii => "ascii",
         PlyFormat::BinaryLittleEndian => "binary_little_endian",
@@ -419,7 +437,8 @@ pub fn encode_ply(g: &Gaussians<f32>, format: PlyFormat) -> Result<Vec<u8>> {
     out.push_str("end_header\n");
     let mut bytes = out.into_bytes();
     for i in 0..g.len() {
-        let r = row(g, i);
+        let mut r = row(g, i);
+        r.extend(extra.iter().map(|(_, v)| v[i]));
         match format {
             PlyFormat::Ascii => {
                 // `{}` prints the shortest decimal that parses back to the same f32: lossless.

@@ -1,0 +1,99 @@
+//! `nemosplat reconstruct INPUT --out DIR [--oracle GT_DIR]`: frames to the 4D scene and every
+//! output of the paper, laid out as the dataset format (`nemosplat_pipeline::outputs`).
+//! Oracle mode takes poses, depth, masks and medium from a synthetic ground-truth folder.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use nemosplat_data::{Overwrite, Sequence};
+use nemosplat_pipeline::oracle::{self, OracleConfig};
+use nemosplat_pipeline::outputs;
+use std::path::PathBuf;
+
+/// Arguments of `nemosplat reconstruct`.
+#[derive(Debug, Args)]
+pub struct ReconstructArgs {
+    /// A folder of images, a video file, or a sequence folder.
+    pub input: PathBuf,
+    /// Output folder (dataset layout).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Take poses, depth, masks and medium from this ground-truth sequence instead of the network.
+    #[arg(long)]
+    pub oracle: Option<PathBuf>,
+    /// Static fusion voxel size (depth units) in oracle mode.
+    #[arg(long, default_value_t = 0.02)]
+    pub voxel_size: f32,
+    /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
+    #[arg(long, default_value_t = 0.5)]
+    pub voxel_sigma: f32,
+    /// Gaussian size in pixels of footprint, in oracle mode.
+    #[arg(long, default_value_t = 0.5)]
+    pub footprint_px: f32,
+    /// Replace OUT if it exists (only once the new reconstruction is complete).
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Runs `nemosplat reconstruct`.
+pub fn run(a: &ReconstructArgs) -> Result<()> {
+    let overwrite = if a.force {
+        Overwrite::Replace
+    } else {
+        Overwrite::Refuse
+    };
+    if a.out.exists() && !a.force {
+        bail!(
+            "{} already exists (pass --force to replace it)",
+            a.out.display()
+        );
+    }
+    let Some(gt_dir) = &a.oracle else {
+        bail!("reconstruction from the network is not available in this build yet: pass --oracle GT_DIR (issue 5 in progress)");
+    };
+    let gt = Sequence::open(gt_dir)
+        .with_context(|| format!("opening the oracle {}", gt_dir.display()))?;
+    let input = nemosplat_data::Input::open(&a.input)?;
+    if input.path() != gt.root.as_path() && !matches!(input, nemosplat_data::Input::Sequence(_)) {
+        tracing::warn!(
+            "oracle mode reads the recorded frames of the ground truth; INPUT is only checked"
+        );
+    }
+    let cfg = OracleConfig {
+        voxel_size: a.voxel_size,
+        voxel_sigma: a.voxel_sigma,
+        footprint_px: a.footprint_px,
+        ..OracleConfig::default()
+    };
+    let t0 = std::time::Instant::now();
+    let rec = oracle::reconstruct(&gt, &cfg)?;
+    let bar = crate::progress::bar("write");
+    let summary = outputs::write(&rec, &a.out, overwrite, |d, t| {
+        bar.set_length(t as u64);
+        bar.set_position(d as u64);
+    })?;
+    bar.finish_and_clear();
+    let pred = Sequence::open(&a.out)?;
+    let scores = oracle::score(&pred, &gt)?;
+    let total = t0.elapsed().as_secs_f64();
+    println!(
+        "{}: {} frames, {} static Gaussians; {:.2} s ({:.3} s/frame), peak heap {:.0} MiB",
+        a.out.display(),
+        summary.frames,
+        summary.static_gaussians,
+        total,
+        total / summary.frames.max(1) as f64,
+        crate::alloc::peak() as f64 / (1024.0 * 1024.0)
+    );
+    println!(
+        "oracle: re-rendered I_obs {:.2} dB, J {:.2} dB (on {:.1} % of pixels), static novel views {}",
+        scores.observed_psnr,
+        scores.clean_psnr,
+        100.0 * scores.clean_coverage,
+        scores.static_novel_psnr.map_or("-".into(), |p| format!("{p:.2} dB"))
+    );
+    let sj = serde_json::to_vec_pretty(
+        &serde_json::json!({ "oracle_scores": scores, "seconds": total }),
+    )?;
+    nemosplat_data::io::write_atomic(&a.out.join("oracle_scores.json"), &sj)?;
+    Ok(())
+}

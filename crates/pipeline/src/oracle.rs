@@ -1,0 +1,366 @@
+//! Oracle mode: poses, intrinsics, depth, dynamic and water masks and the medium come from a
+//! ground-truth sequence instead of the network; everything after the network runs as usual.
+//! Per pixel, the Gaussian's colour is the *restored* radiance
+//! `J = (I - B_inf (1 - e^{-beta_B D})) / max(e^{-beta_D D}, t_min)` of the recorded frame, its
+//! position the unprojected depth (pixel centres), its size the pixel footprint, so the raw
+//! channels go through the same voxel fusion and activation as the network's.
+
+use crate::{PipelineError, Result};
+use nemosplat_data::{Layer, MaskKind, Sequence};
+use nemosplat_medium::{restore, DEFAULT_T_MIN};
+use nemosplat_scene::gaussian::{raw_channels, GaussianSet};
+use nemosplat_scene::partition::{roles, select, PixelRole, DEFAULT_TAU};
+use nemosplat_scene::scene4d::{Scene4D, SceneFrame};
+use nemosplat_scene::unproject::{unproject, PixelCentre};
+use nemosplat_scene::voxel::voxelize;
+use nemosplat_splat::sh::SH_C0;
+use serde::{Deserialize, Serialize};
+
+/// Settings of the oracle scene.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OracleConfig {
+    /// Voxel edge of the static fusion, in depth units (m).
+    pub voxel_size: f32,
+    /// Gaussian standard deviation in pixels of footprint at its depth...
+    pub footprint_px: f32,
+    /// ...and at least this fraction of the voxel edge (a fused voxel stands for its whole
+    /// extent: a smaller Gaussian would alias when seen from farther away).
+    pub voxel_sigma: f32,
+    pub opacity: f32,
+    pub tau: f32,
+    /// Pixels whose depth differs from a 4-neighbour's by more than this fraction mix two
+    /// surfaces (silhouettes): they get no Gaussian, or they would float between the two.
+    pub edge_rel_depth: f32,
+    /// Static Gaussians are not taken within this many pixels of a dynamic or water pixel
+    /// (those pixels mix the object or the water into the static scene).
+    pub guard_px: usize,
+}
+
+impl Default for OracleConfig {
+    fn default() -> Self {
+        OracleConfig {
+            voxel_size: 0.02,
+            footprint_px: 0.5,
+            voxel_sigma: 0.5,
+            opacity: 0.995,
+            tau: DEFAULT_TAU,
+            edge_rel_depth: 0.03,
+            guard_px: 2,
+        }
+    }
+}
+
+/// The raw (pre-activation) channels of a degree-0 Gaussian with the given activated values,
+/// the inverse of `GaussianSet::activate` (opacity exponent 0).
+pub fn raw_degree0(opacity: f32, sigma: f32, rgb: [f32; 3]) -> [f32; 11] {
+    let o = opacity.clamp(1e-6, 1.0 - 1e-6);
+    // min(0.001 softplus(x), 0.3) = sigma  =>  x = ln(exp(sigma / 0.001) - 1).
+    let y = (sigma.min(0.3) / 0.001).max(1e-6);
+    let x = if y > 20.0 { y } else { y.exp_m1().ln() };
+    let mut r = [0f32; 11];
+    r[0] = (o / (1.0 - o)).ln();
+    r[1..4].fill(x);
+    r[7] = 1.0; // rotation (x, y, z, w) = identity
+    for c in 0..3 {
+        r[8 + c] = ((rgb[c] - 0.5) as f64 / SH_C0) as f32;
+    }
+    r
+}
+
+/// Pixels that mix surfaces: a 4-neighbour's depth differs by more than `rel` of its own.
+pub fn depth_edges(depth: &[f32], w: usize, h: usize, rel: f32) -> Vec<bool> {
+    let mut e = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let d = depth[y * w + x];
+            let far = |q: usize| (depth[q] - d).abs() > rel * d.min(depth[q]);
+            e[y * w + x] = (x > 0 && far(y * w + x - 1))
+                || (x + 1 < w && far(y * w + x + 1))
+                || (y > 0 && far((y - 1) * w + x))
+                || (y + 1 < h && far((y + 1) * w + x));
+        }
+    }
+    e
+}
+
+/// `mask` grown by `r` pixels (square neighbourhood).
+pub fn dilate(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
+    let mut out = mask.to_vec();
+    for y in 0..h {
+        for x in 0..w {
+            if !mask[y * w + x] {
+                continue;
+            }
+            for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                    out[yy * w + xx] = true;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The oracle scene of the frames of `gt` (recorded frames from `gt/images`).
+pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>>)> {
+    let (w, h) = (gt.meta.width, gt.meta.height);
+    let water_depth = gt
+        .meta
+        .depth
+        .as_ref()
+        .and_then(|d| d.water_depth)
+        .unwrap_or(100.0) as f32;
+    let c = raw_channels(0);
+    let (mut pts, mut feats, mut conf) = (Vec::new(), Vec::new(), Vec::new());
+    let mut dynamic = Vec::with_capacity(gt.len());
+    let mut frames = Vec::with_capacity(gt.len());
+    let mut restored = Vec::with_capacity(gt.len());
+    for i in 0..gt.len() {
+        let missing = |what: &str| {
+            PipelineError::Invalid(format!(
+                "{}: oracle needs {what} for frame {i}",
+                gt.root.display()
+            ))
+        };
+        let obs = gt.rgb(Layer::Images, i)?;
+        let depth = gt.depth(i)?.ok_or_else(|| missing("depth"))?;
+        let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
+        let dyn_mask = gt
+            .mask(MaskKind::Dynamic, i)?
+            .ok_or_else(|| missing("masks/dynamic"))?;
+        let water = gt
+            .mask(MaskKind::Water, i)?
+            .ok_or_else(|| missing("masks/water"))?;
+        let camera = gt.camera(i)?;
+        let k = gt.intrinsics(i);
+        let pose = camera.cam_from_world;
+        let pose3 = [pose[0], pose[1], pose[2]];
+        let kf = [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32];
+        let j = restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?;
+        let means = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
+        let prob: Vec<f32> = dyn_mask
+            .iter()
+            .map(|&m| if m { 1.0 } else { 0.0 })
+            .collect();
+        let r = roles(&prob, &water, cfg.tau)?;
+        let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
+        let guard = {
+            let near: Vec<bool> = dyn_mask
+                .iter()
+                .zip(&water)
+                .map(|(&d, &wt)| d || wt)
+                .collect();
+            dilate(&near, w, h, cfg.guard_px)
+        };
+        let raw_of = |p: usize| {
+            let sigma = (cfg.footprint_px * depth[p] / kf[0]).max(cfg.voxel_sigma * cfg.voxel_size);
+            let rgb = [
+                j[3 * p].clamp(0.0, 1.0),
+                j[3 * p + 1].clamp(0.0, 1.0),
+                j[3 * p + 2].clamp(0.0, 1.0),
+            ];
+            raw_degree0(cfg.opacity, sigma, rgb)
+        };
+        for p in select(&r, PixelRole::Static)
+            .into_iter()
+            .filter(|&p| !edges[p] && !guard[p])
+        {
+            pts.extend_from_slice(&means[3 * p..3 * p + 3]);
+            feats.extend_from_slice(&raw_of(p));
+            // Closer observations are sharper: they dominate a voxel's average.
+            conf.push(-depth[p]);
+        }
+        let dp: Vec<usize> = select(&r, PixelRole::Dynamic)
+            .into_iter()
+            .filter(|&p| !edges[p])
+            .collect();
+        let mut dm = Vec::with_capacity(3 * dp.len());
+        let mut draw = Vec::with_capacity(c * dp.len());
+        for &p in &dp {
+            dm.extend_from_slice(&means[3 * p..3 * p + 3]);
+            draw.extend_from_slice(&raw_of(p));
+        }
+        dynamic.push(GaussianSet::activate(&dm, &draw, 0, 0.0)?);
+        frames.push(SceneFrame {
+            camera,
+            stamp: gt.meta.frames[i].stamp,
+            medium: Some(medium),
+        });
+        restored.push(j);
+    }
+    let static_set = if conf.is_empty() {
+        GaussianSet::default()
+    } else {
+        let vx = voxelize(&pts, &feats, &conf, cfg.voxel_size)?;
+        // The fused weights sum to just under one; renormalise the raw channels' scale-free
+        // parts is unnecessary: activation is applied to the averaged logits as the reference.
+        GaussianSet::activate(&vx.means, &vx.feats, 0, 0.0)?
+    };
+    Ok((
+        Scene4D {
+            static_set,
+            dynamic,
+            frames,
+            water_depth,
+        },
+        restored,
+    ))
+}
+
+/// The whole oracle reconstruction of `gt`: the scene, the per-frame "predictions" (the ground
+/// truth itself) and the held-out poses as novel views.
+pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::Reconstruction> {
+    use crate::outputs::{FramePrediction, NovelView, Reconstruction};
+    let t0 = std::time::Instant::now();
+    let (scene, _restored) = build(gt, cfg)?;
+    let build_s = t0.elapsed().as_secs_f64();
+    let poses = gt
+        .poses
+        .as_ref()
+        .ok_or_else(|| PipelineError::Invalid(format!("{}: no poses", gt.root.display())))?;
+    let mut frames = Vec::with_capacity(gt.len());
+    for i in 0..gt.len() {
+        let missing = |what: &str| {
+            PipelineError::Invalid(format!(
+                "{}: oracle needs {what} for frame {i}",
+                gt.root.display()
+            ))
+        };
+        let dyn_mask = gt
+            .mask(MaskKind::Dynamic, i)?
+            .ok_or_else(|| missing("masks/dynamic"))?;
+        frames.push(FramePrediction {
+            name: gt.meta.frames[i].name.clone(),
+            stamp: gt.meta.frames[i].stamp,
+            cam_from_world: poses[i],
+            intrinsics: gt.intrinsics(i),
+            depth: gt.depth(i)?.ok_or_else(|| missing("depth"))?,
+            confidence: None,
+            dynamic_prob: dyn_mask
+                .iter()
+                .map(|&m| if m { 1.0 } else { 0.0 })
+                .collect(),
+            water: gt
+                .mask(MaskKind::Water, i)?
+                .ok_or_else(|| missing("masks/water"))?,
+            medium: gt.medium(i)?.ok_or_else(|| missing("the medium"))?,
+        });
+    }
+    let mut novel_views = Vec::new();
+    if let Some(h) = gt.heldout()? {
+        for i in 0..h.len() {
+            novel_views.push(NovelView {
+                name: h.meta.frames[i].name.clone(),
+                stamp: h.meta.frames[i].stamp,
+                camera: h.camera(i)?,
+            });
+        }
+    }
+    Ok(Reconstruction {
+        name: format!("{}-oracle", gt.meta.name),
+        width: gt.meta.width,
+        height: gt.meta.height,
+        fps: gt.meta.fps,
+        depth_units: "metres".into(),
+        tau: cfg.tau,
+        frames,
+        scene,
+        novel_views,
+        provenance: serde_json::json!({
+            "mode": "oracle",
+            "ground_truth": gt.root.display().to_string(),
+            "config": cfg,
+            "version": env!("CARGO_PKG_VERSION"),
+        }),
+        timings: vec![("scene (unproject, partition, fusion)".into(), build_s)],
+    })
+}
+
+/// PSNRs of an oracle reconstruction against its ground truth.
+#[derive(Clone, Debug, Serialize)]
+pub struct OracleScores {
+    /// Re-rendered `I_obs` against the recorded frames, every pixel.
+    pub observed_psnr: f64,
+    /// Rendered `J` against the clean ground truth, on pixels whose true transmission is above
+    /// the clamp in every channel (elsewhere the recording holds too little of the scene).
+    pub clean_psnr: f64,
+    pub clean_coverage: f64,
+    /// Static-only novel views against the held-out static ground truth, same pixels rule.
+    pub static_novel_psnr: Option<f64>,
+}
+
+fn psnr_of(se: f64, n: usize) -> f64 {
+    if n == 0 {
+        return f64::NAN;
+    }
+    let mse = se / n as f64;
+    if mse == 0.0 {
+        f64::INFINITY
+    } else {
+        -10.0 * mse.log10()
+    }
+}
+
+fn accumulate(a: &[f32], b: &[f32], mask: Option<&[bool]>, se: &mut f64, n: &mut usize) {
+    for p in 0..a.len() / 3 {
+        if mask.is_some_and(|m| !m[p]) {
+            continue;
+        }
+        for c in 0..3 {
+            let d = (a[3 * p + c] - b[3 * p + c]) as f64;
+            *se += d * d;
+        }
+        *n += 3;
+    }
+}
+
+/// Scores the reconstruction written at `pred` against `gt`.
+pub fn score(pred: &Sequence, gt: &Sequence) -> Result<OracleScores> {
+    use nemosplat_medium::transmission_ok;
+    let (mut se_o, mut n_o, mut se_j, mut n_j, mut tot) = (0.0, 0, 0.0, 0, 0usize);
+    for i in 0..gt.len() {
+        let g_obs = gt.rgb(Layer::Images, i)?;
+        let p_obs = pred.rgb(Layer::Images, i)?;
+        accumulate(&p_obs.data, &g_obs.data, None, &mut se_o, &mut n_o);
+        let depth = gt.depth(i)?.unwrap_or_default();
+        let m = gt
+            .medium(i)?
+            .ok_or_else(|| PipelineError::Invalid("ground truth without medium".into()))?;
+        let ok = transmission_ok(&depth, &m, DEFAULT_T_MIN)?;
+        tot += ok.len();
+        accumulate(
+            &pred.rgb(Layer::Clean, i)?.data,
+            &gt.rgb(Layer::Clean, i)?.data,
+            Some(&ok),
+            &mut se_j,
+            &mut n_j,
+        );
+    }
+    let static_novel_psnr = match (pred.heldout()?, gt.heldout()?) {
+        (Some(ph), Some(gh)) => {
+            let (mut se, mut n) = (0.0, 0);
+            for i in 0..gh.len() {
+                let depth = gh.depth(i)?.unwrap_or_default();
+                let m = gh.medium(i)?.ok_or_else(|| {
+                    PipelineError::Invalid("held-out views without medium".into())
+                })?;
+                let ok = transmission_ok(&depth, &m, DEFAULT_T_MIN)?;
+                accumulate(
+                    &ph.rgb(Layer::Static, i)?.data,
+                    &gh.rgb(Layer::Static, i)?.data,
+                    Some(&ok),
+                    &mut se,
+                    &mut n,
+                );
+            }
+            Some(psnr_of(se, n))
+        }
+        _ => None,
+    };
+    Ok(OracleScores {
+        observed_psnr: psnr_of(se_o, n_o),
+        clean_psnr: psnr_of(se_j, n_j),
+        clean_coverage: n_j as f64 / (3 * tot.max(1)) as f64,
+        static_novel_psnr,
+    })
+}

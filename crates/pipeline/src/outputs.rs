@@ -1,0 +1,358 @@
+//! Writing a reconstruction in the dataset layout (docs/DATASET.md), so `nemosplat eval --pred
+//! OUT --gt GT` scores it directly: `images/` the re-rendered `I_obs`, `clean/` the restored
+//! `J_GS`, `static/` the static scene alone, `depth/` and `confidence/`, `masks/`, per-pixel
+//! `medium/`, poses (TUM, COLMAP), `heldout/` novel views when poses for them are given, plus
+//! `scene/static.ply`, `scene/dynamic/NNNN.ply`, `scene/scene4d.ply` (every Gaussian with a
+//! temporal centre and scale: Spacetime-Gaussians style, static ones timeless), `media.json`,
+//! `summary.json` and `report.md` with a contact sheet. All staged and renamed at the end.
+
+use crate::Result;
+use nemosplat_data::format::{frame_name, DepthMeta, FrameMeta, Intrinsics, HELDOUT_DIR};
+use nemosplat_data::io::{write_f32_safetensors, write_rgb_png};
+use nemosplat_data::poses::Mat4;
+use nemosplat_data::{Layer, MaskKind, Overwrite, SequenceMeta, SequenceWriter};
+use nemosplat_medium::Medium;
+use nemosplat_scene::scene4d::{Content, Scene4D, Water};
+use nemosplat_splat::ply::{encode_ply_with, PlyFormat};
+use nemosplat_splat::Camera;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What was predicted for one frame.
+#[derive(Clone, Debug)]
+pub struct FramePrediction {
+    pub name: String,
+    pub stamp: f64,
+    pub cam_from_world: Mat4,
+    pub intrinsics: Intrinsics,
+    /// `[H, W]`.
+    pub depth: Vec<f32>,
+    pub confidence: Option<Vec<f32>>,
+    /// `[H, W]` in [0, 1].
+    pub dynamic_prob: Vec<f32>,
+    /// `[H, W]` true on open water.
+    pub water: Vec<bool>,
+    pub medium: Medium,
+}
+
+/// A novel view to render (e.g. the held-out poses of a synthetic sequence).
+#[derive(Clone, Debug)]
+pub struct NovelView {
+    pub name: String,
+    pub stamp: f64,
+    pub camera: Camera<f32>,
+}
+
+/// Everything `reconstruct` writes.
+#[derive(Clone, Debug)]
+pub struct Reconstruction {
+    pub name: String,
+    pub width: usize,
+    pub height: usize,
+    pub fps: f64,
+    pub depth_units: String,
+    pub tau: f32,
+    pub frames: Vec<FramePrediction>,
+    pub scene: Scene4D,
+    pub novel_views: Vec<NovelView>,
+    pub provenance: serde_json::Value,
+    /// Seconds spent before writing, by phase.
+    pub timings: Vec<(String, f64)>,
+}
+
+/// `summary.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub name: String,
+    pub frames: usize,
+    pub width: usize,
+    pub height: usize,
+    pub static_gaussians: usize,
+    pub dynamic_gaussians_mean: f64,
+    pub novel_views: usize,
+    pub timings_s: Vec<(String, f64)>,
+    pub outputs: Vec<String>,
+}
+
+fn gray(v: &[f32], lo: f32, hi: f32) -> Vec<f32> {
+    v.iter()
+        .flat_map(|&x| {
+            let t = if hi > lo {
+                ((x - lo) / (hi - lo)).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            [t, t, t]
+        })
+        .collect()
+}
+
+/// A contact sheet: rows of frames, columns of images `[H, W, 3]` of one size.
+fn contact_sheet(rows: &[Vec<Vec<f32>>], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
+    let cols = rows.first().map_or(0, |r| r.len());
+    let (sw, sh) = (cols * w, rows.len() * h);
+    let mut out = vec![1.0f32; 3 * sw * sh];
+    for (ri, row) in rows.iter().enumerate() {
+        for (ci, img) in row.iter().enumerate() {
+            for y in 0..h {
+                let dst = 3 * ((ri * h + y) * sw + ci * w);
+                out[dst..dst + 3 * w].copy_from_slice(&img[3 * y * w..3 * (y + 1) * w]);
+            }
+        }
+    }
+    (out, sw, sh)
+}
+
+fn nearest_frame(frames: &[FramePrediction], stamp: f64) -> usize {
+    let mut best = 0;
+    for (i, f) in frames.iter().enumerate() {
+        if (f.stamp - stamp).abs() < (frames[best].stamp - stamp).abs() {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Writes the reconstruction to `out` (all-or-nothing).
+pub fn write(
+    rec: &Reconstruction,
+    out: &Path,
+    overwrite: Overwrite,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Summary> {
+    let t0 = Instant::now();
+    let (w, h) = (rec.width, rec.height);
+    let k0 = rec
+        .frames
+        .first()
+        .map(|f| f.intrinsics)
+        .ok_or_else(|| crate::PipelineError::Invalid("no frames".into()))?;
+    let mut meta = SequenceMeta::new(&rec.name, w, h, rec.fps, k0);
+    meta.depth = Some(DepthMeta {
+        png_metres_per_unit: 0.001,
+        water_depth: Some(rec.scene.water_depth as f64),
+        units: rec.depth_units.clone(),
+    });
+    meta.provenance = rec.provenance.clone();
+    let held_meta = {
+        let mut m = meta.clone();
+        m.name = format!("{}-heldout", rec.name);
+        m
+    };
+    let mut writer = SequenceWriter::create(out, meta, overwrite)?;
+    let dir = writer.staging_dir().to_path_buf();
+    let total = rec.frames.len() + rec.novel_views.len();
+    let mut thumbs = Vec::new();
+    let mut media = Vec::new();
+    for (i, f) in rec.frames.iter().enumerate() {
+        let name = frame_name(i);
+        let r = rec.scene.render_frame(i, Water::With)?;
+        let observed = r.observed.clone().unwrap_or_default();
+        writer.write_rgb(Layer::Images, &name, &observed)?;
+        writer.write_rgb(Layer::Clean, &name, &r.clean)?;
+        let st = rec.scene.render(
+            &rec.scene.frames[i].camera,
+            Content::StaticOnly,
+            Water::Without,
+            None,
+        )?;
+        writer.write_rgb(Layer::Static, &name, &st.clean)?;
+        writer.write_depth(&name, &f.depth, Some(&f.water))?;
+        if let Some(c) = &f.confidence {
+            write_f32_safetensors(
+                &dir.join("confidence").join(format!("{name}.safetensors")),
+                &[("confidence", vec![h, w], c)],
+            )?;
+        }
+        let dm: Vec<bool> = f.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
+        writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
+        writer.write_mask(MaskKind::Water, &name, &f.water)?;
+        writer.write_medium(&name, &f.medium)?;
+        let mean3 = |v: &[f32]| {
+            let n = (v.len() / 3).max(1) as f32;
+            let mut m = [0f32; 3];
+            for p in v.chunks_exact(3) {
+                for c in 0..3 {
+                    m[c] += p[c] / n;
+                }
+            }
+            m
+        };
+        media.push(serde_json::json!({
+            "name": name, "stamp": f.stamp, "b_inf": f.medium.b_inf,
+            "beta_d_mean": mean3(&f.medium.beta_d), "beta_b_mean": mean3(&f.medium.beta_b),
+        }));
+        if i == 0 || i == rec.frames.len() / 2 || i + 1 == rec.frames.len() {
+            let dmax = f
+                .depth
+                .iter()
+                .zip(&f.water)
+                .filter(|(_, &wt)| !wt)
+                .map(|(&d, _)| d)
+                .fold(0.0f32, f32::max);
+            thumbs.push(vec![
+                observed,
+                r.clean.clone(),
+                st.clean,
+                gray(&f.depth, 0.0, dmax),
+                gray(&f.dynamic_prob, 0.0, 1.0),
+                gray(
+                    &f.water
+                        .iter()
+                        .map(|&x| if x { 1.0 } else { 0.0 })
+                        .collect::<Vec<_>>(),
+                    0.0,
+                    1.0,
+                ),
+            ]);
+        }
+        writer.push_frame(
+            FrameMeta {
+                name,
+                stamp: f.stamp,
+                b_inf: Some(f.medium.b_inf),
+                intrinsics: (f.intrinsics != k0).then_some(f.intrinsics),
+            },
+            f.cam_from_world,
+        );
+        progress(i + 1, total);
+    }
+    if !rec.novel_views.is_empty() {
+        let mut held = writer.nested(HELDOUT_DIR, held_meta)?;
+        for (i, v) in rec.novel_views.iter().enumerate() {
+            let name = frame_name(i);
+            let near = nearest_frame(&rec.frames, v.stamp);
+            let medium = &rec.frames[near].medium;
+            let full = rec.scene.render(
+                &v.camera,
+                Content::WithDynamicOf(near),
+                Water::With,
+                Some(medium),
+            )?;
+            held.write_rgb(
+                Layer::Images,
+                &name,
+                &full.observed.clone().unwrap_or_default(),
+            )?;
+            held.write_rgb(Layer::Clean, &name, &full.clean)?;
+            let st = rec
+                .scene
+                .render(&v.camera, Content::StaticOnly, Water::Without, None)?;
+            held.write_rgb(Layer::Static, &name, &st.clean)?;
+            let k = Intrinsics {
+                fx: v.camera.fx as f64,
+                fy: v.camera.fy as f64,
+                cx: v.camera.cx as f64,
+                cy: v.camera.cy as f64,
+            };
+            let m = v.camera.cam_from_world.map(|r| r.map(|x| x as f64));
+            held.push_frame(
+                FrameMeta {
+                    name,
+                    stamp: v.stamp,
+                    b_inf: Some(medium.b_inf),
+                    intrinsics: (k != k0).then_some(k),
+                },
+                m,
+            );
+            progress(rec.frames.len() + i + 1, total);
+        }
+        held.finish()?;
+    }
+    // Gaussians: static, per frame dynamic, and one 4D file.
+    let sd = dir.join("scene");
+    let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| -> Result<()> {
+        let bytes = encode_ply_with(g, PlyFormat::BinaryLittleEndian, &[])
+            .map_err(nemosplat_scene::SceneError::from)?;
+        Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
+    };
+    ply(&sd.join("static.ply"), &rec.scene.static_set.to_splat())?;
+    let mut all = rec.scene.static_set.clone();
+    let n_frames = rec.frames.len().max(1) as f32;
+    let mut t_center = vec![0.5f32; rec.scene.static_set.len()];
+    let mut t_scale = vec![1e6f32; rec.scene.static_set.len()];
+    for (i, d) in rec.scene.dynamic.iter().enumerate() {
+        ply(
+            &sd.join("dynamic").join(format!("{}.ply", frame_name(i))),
+            &d.to_splat(),
+        )?;
+        all.extend(d)?;
+        t_center.extend(std::iter::repeat_n((i as f32 + 0.5) / n_frames, d.len()));
+        t_scale.extend(std::iter::repeat_n(0.5 / n_frames, d.len()));
+    }
+    let ply4 = encode_ply_with(
+        &all.to_splat(),
+        PlyFormat::BinaryLittleEndian,
+        &[("trbf_center", &t_center), ("trbf_scale", &t_scale)],
+    )
+    .map_err(nemosplat_scene::SceneError::from)?;
+    nemosplat_data::io::write_atomic(&sd.join("scene4d.ply"), &ply4)?;
+    let media_json = serde_json::to_vec_pretty(
+        &serde_json::json!({ "frames": media, "units": format!("1/{}", rec.depth_units) }),
+    )
+    .map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
+    nemosplat_data::io::write_atomic(&dir.join("media.json"), &media_json)?;
+    let (sheet, sw, sh) = contact_sheet(&thumbs, w, h);
+    if sw > 0 {
+        write_rgb_png(&dir.join("report").join("contact.png"), &sheet, sw, sh)?;
+    }
+    let (ns, nd) = rec.scene.counts();
+    let mut timings = rec.timings.clone();
+    timings.push(("write".into(), t0.elapsed().as_secs_f64()));
+    let outputs: Vec<String> = [
+        "images/",
+        "clean/",
+        "static/",
+        "depth/",
+        "masks/dynamic/",
+        "masks/water/",
+        "medium/",
+        "poses/tum.txt",
+        "poses/colmap/",
+        "scene/static.ply",
+        "scene/dynamic/",
+        "scene/scene4d.ply",
+        "media.json",
+        "summary.json",
+        "report.md",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(
+        rec.frames
+            .first()
+            .and_then(|f| f.confidence.as_ref())
+            .map(|_| "confidence/".to_string()),
+    )
+    .chain((!rec.novel_views.is_empty()).then(|| "heldout/".to_string()))
+    .collect();
+    let summary = Summary {
+        name: rec.name.clone(),
+        frames: rec.frames.len(),
+        width: w,
+        height: h,
+        static_gaussians: ns,
+        dynamic_gaussians_mean: nd.iter().sum::<usize>() as f64 / nd.len().max(1) as f64,
+        novel_views: rec.novel_views.len(),
+        timings_s: timings.clone(),
+        outputs,
+    };
+    let sj = serde_json::to_vec_pretty(
+        &serde_json::json!({ "summary": summary, "provenance": rec.provenance }),
+    )
+    .map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
+    nemosplat_data::io::write_atomic(&dir.join("summary.json"), &sj)?;
+    let mut md = format!(
+        "# Reconstruction `{}`\n\n{} frames at {}x{}; {} static Gaussians, {:.0} dynamic per frame on average; {} novel views.\n\n",
+        rec.name, summary.frames, w, h, ns, summary.dynamic_gaussians_mean, summary.novel_views
+    );
+    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, restored J, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
+    for (p, s) in &timings {
+        md.push_str(&format!("| {p} | {s:.2} |\n"));
+    }
+    md.push_str(&format!("\nProvenance: `{}`\n", rec.provenance));
+    nemosplat_data::io::write_atomic(&dir.join("report.md"), md.as_bytes())?;
+    let _: PathBuf = writer.finish()?;
+    Ok(summary)
+}
