@@ -21,7 +21,7 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub oracle: Option<PathBuf>,
     /// Static fusion voxel size (depth units) in oracle mode.
-    #[arg(long, default_value_t = 0.02)]
+    #[arg(long, default_value_t = 0.01)]
     pub voxel_size: f32,
     /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
     #[arg(long, default_value_t = 0.5)]

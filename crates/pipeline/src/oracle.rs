@@ -29,17 +29,18 @@ pub struct OracleConfig {
     pub opacity: f32,
     pub tau: f32,
     /// Pixels whose depth differs from a 4-neighbour's by more than this fraction mix two
-    /// surfaces (silhouettes): they get no Gaussian, or they would float between the two.
+    /// surfaces (silhouettes): their Gaussian moves to the nearest surface around them (3x3
+    /// minimum) — a thin rim on the foreground object — instead of floating between the two.
     pub edge_rel_depth: f32,
-    /// Static Gaussians are not taken within this many pixels of a dynamic or water pixel
-    /// (those pixels mix the object or the water into the static scene).
+    /// Pixels within this many pixels of a dynamic one go to the frame's dynamic set, not the
+    /// static scene (they mix the moving object into the background).
     pub guard_px: usize,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
         OracleConfig {
-            voxel_size: 0.02,
+            voxel_size: 0.01,
             footprint_px: 0.5,
             voxel_sigma: 0.5,
             opacity: 0.995,
@@ -81,6 +82,29 @@ pub fn depth_edges(depth: &[f32], w: usize, h: usize, rel: f32) -> Vec<bool> {
         }
     }
     e
+}
+
+/// Depth with edge pixels moved to the nearest surface of their 3x3 neighbourhood (open water
+/// left out of the minimum).
+pub fn snap_edges(depth: &[f32], water: &[bool], edges: &[bool], w: usize, h: usize) -> Vec<f32> {
+    let mut out = depth.to_vec();
+    for y in 0..h {
+        for x in 0..w {
+            if !edges[y * w + x] {
+                continue;
+            }
+            let mut m = depth[y * w + x];
+            for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                    if !water[yy * w + xx] {
+                        m = m.min(depth[yy * w + xx]);
+                    }
+                }
+            }
+            out[y * w + x] = m;
+        }
+    }
+    out
 }
 
 /// `mask` grown by `r` pixels (square neighbourhood).
@@ -137,21 +161,18 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         let pose3 = [pose[0], pose[1], pose[2]];
         let kf = [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32];
         let j = restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?;
-        let means = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
-        let prob: Vec<f32> = dyn_mask
-            .iter()
-            .map(|&m| if m { 1.0 } else { 0.0 })
-            .collect();
-        let r = roles(&prob, &water, cfg.tau)?;
+        // Restoration above used the true depth; the Gaussians of silhouette pixels move to
+        // the foreground surface.
         let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
-        let guard = {
-            let near: Vec<bool> = dyn_mask
-                .iter()
-                .zip(&water)
-                .map(|(&d, &wt)| d || wt)
-                .collect();
-            dilate(&near, w, h, cfg.guard_px)
-        };
+        let depth = snap_edges(&depth, &water, &edges, w, h);
+        let means = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
+        // The rim around moving objects blends them with the background: it goes with the
+        // frame's dynamic set, never into the static scene (where it would ghost).
+        let guard = dilate(&dyn_mask, w, h, cfg.guard_px);
+        // Silhouette pixels are view-specific blends as well: they stay with their frame.
+        let local: Vec<bool> = guard.iter().zip(&edges).map(|(&g, &e)| g || e).collect();
+        let prob: Vec<f32> = local.iter().map(|&m| if m { 1.0 } else { 0.0 }).collect();
+        let r = roles(&prob, &water, cfg.tau)?;
         let raw_of = |p: usize| {
             let sigma = (cfg.footprint_px * depth[p] / kf[0]).max(cfg.voxel_sigma * cfg.voxel_size);
             let rgb = [
@@ -161,19 +182,13 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
             ];
             raw_degree0(cfg.opacity, sigma, rgb)
         };
-        for p in select(&r, PixelRole::Static)
-            .into_iter()
-            .filter(|&p| !edges[p] && !guard[p])
-        {
+        for p in select(&r, PixelRole::Static) {
             pts.extend_from_slice(&means[3 * p..3 * p + 3]);
             feats.extend_from_slice(&raw_of(p));
             // Closer observations are sharper: they dominate a voxel's average.
             conf.push(-depth[p]);
         }
-        let dp: Vec<usize> = select(&r, PixelRole::Dynamic)
-            .into_iter()
-            .filter(|&p| !edges[p])
-            .collect();
+        let dp = select(&r, PixelRole::Dynamic);
         let mut dm = Vec::with_capacity(3 * dp.len());
         let mut draw = Vec::with_capacity(c * dp.len());
         for &p in &dp {
