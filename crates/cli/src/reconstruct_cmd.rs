@@ -20,6 +20,25 @@ pub struct ReconstructArgs {
     /// Take poses, depth, masks and medium from this ground-truth sequence instead of the network.
     #[arg(long)]
     pub oracle: Option<PathBuf>,
+    /// The network: a safetensors checkpoint, or a configuration name (tiny, small, full) to run
+    /// with seeded random weights (for testing the pipeline; nothing is learned).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Configuration of a checkpoint given to --model.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Text prompt for the dynamic mask (e.g. "fish").
+    #[arg(long)]
+    pub prompt: Option<String>,
+    /// Recent frames kept in the streaming cache (besides frame 0).
+    #[arg(long, default_value_t = 16)]
+    pub window: usize,
+    /// Keep one frame in N.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
     /// Static fusion voxel size (depth units) in oracle mode.
     #[arg(long, default_value_t = 0.01)]
     pub voxel_size: f32,
@@ -48,7 +67,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         );
     }
     let Some(gt_dir) = &a.oracle else {
-        bail!("reconstruction from the network is not available in this build yet: pass --oracle GT_DIR (issue 5 in progress)");
+        return run_network(a, overwrite);
     };
     let gt = Sequence::open(gt_dir)
         .with_context(|| format!("opening the oracle {}", gt_dir.display()))?;
@@ -95,5 +114,84 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         &serde_json::json!({ "oracle_scores": scores, "seconds": total }),
     )?;
     nemosplat_data::io::write_atomic(&a.out.join("oracle_scores.json"), &sj)?;
+    Ok(())
+}
+
+fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
+    use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
+    use nemosplat_pipeline::network::{self, NetworkConfig};
+    let Some(model) = &a.model else {
+        bail!("no trained NemoSplat model ships yet: pass --model PATH (a checkpoint), --model small (random weights, to test the pipeline) or --oracle GT_DIR");
+    };
+    if a.prompt.is_some() {
+        bail!("--prompt needs the MiniLM text encoder, which is not in this build yet");
+    }
+    // Check the input before any output is touched.
+    let input = nemosplat_data::Input::open(&a.input)
+        .with_context(|| format!("reading {}", a.input.display()))?;
+    let (cfg_name, path) = match NemoSplatConfig::preset(model) {
+        Some(_) => (model.clone(), None),
+        None => (a.config.clone(), Some(PathBuf::from(model))),
+    };
+    let Some(cfg) = NemoSplatConfig::preset(&cfg_name) else {
+        bail!("unknown configuration {cfg_name:?} (tiny, small, full)");
+    };
+    let t0 = std::time::Instant::now();
+    let net = match &path {
+        None => {
+            tracing::warn!(config = %cfg_name, "random weights: the outputs exercise the pipeline, they mean nothing");
+            eprintln!("warning: --model {cfg_name}: seeded random weights (pipeline test; nothing is learned)");
+            let src = nemosplat_model::RandomInit {
+                seed: 7,
+                dtype: candle_core::DType::F32,
+                device: candle_core::Device::Cpu,
+            };
+            NemoSplatNet::from_source(&src, &cfg)?
+        }
+        Some(p) => {
+            let ck = nemosplat_model::Checkpoint::from_safetensors(
+                p,
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )?;
+            let net = NemoSplatNet::from_source(&ck, &cfg)?;
+            ck.finish(&nemosplat_model::geometry::IGNORED_PREFIXES)?;
+            net
+        }
+    };
+    let load_s = t0.elapsed().as_secs_f64();
+    let ncfg = NetworkConfig {
+        cache: nemosplat_model::CachePolicy::Window { recent: a.window },
+        stride: a.stride,
+        max_frames: a.max_frames,
+        ..NetworkConfig::default()
+    };
+    let bar = crate::progress::bar("frames");
+    let mut rec = network::reconstruct(&input, &net, None, &ncfg, |n| bar.set_position(n as u64))?;
+    bar.finish_and_clear();
+    rec.timings.insert(0, ("load model".into(), load_s));
+    let n = rec.frames.len();
+    let net_s = rec
+        .timings
+        .iter()
+        .find(|(k, _)| k == "network")
+        .map_or(0.0, |t| t.1);
+    let bar = crate::progress::bar("write");
+    let summary = outputs::write(&rec, &a.out, overwrite, |d, t| {
+        bar.set_length(t as u64);
+        bar.set_position(d as u64);
+    })?;
+    bar.finish_and_clear();
+    let total = t0.elapsed().as_secs_f64();
+    println!(
+        "{}: {} frames, {} static Gaussians; network {:.3} s/frame, total {:.2} s ({:.3} s/frame), peak heap {:.0} MiB",
+        a.out.display(),
+        n,
+        summary.static_gaussians,
+        net_s / n.max(1) as f64,
+        total,
+        total / n.max(1) as f64,
+        crate::alloc::peak() as f64 / (1024.0 * 1024.0)
+    );
     Ok(())
 }

@@ -23,7 +23,8 @@ pub struct Conv {
 }
 
 impl Conv {
-    fn load(
+    /// Loads `weight [cout, cin, k, k]` (and `bias`) at `vb`.
+    pub fn load(
         vb: &Vb,
         cin: usize,
         cout: usize,

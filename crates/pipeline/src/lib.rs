@@ -6,6 +6,7 @@
 //!
 //! What it does not do: run the network itself (`nemosplat-model`) or train.
 
+pub mod network;
 pub mod oracle;
 pub mod outputs;
 

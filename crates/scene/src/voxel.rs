@@ -20,6 +20,10 @@ pub struct Voxelized {
     pub means: Vec<f32>,
     /// `[N, F]` fused features.
     pub feats: Vec<f32>,
+    /// `[N]` log-sum-exp of each voxel's confidences: the confidence a fused point carries
+    /// when it is fused again with later points (the softmax then weights it as all its points
+    /// together, so fusing in several passes equals one pass, up to the 1e-6).
+    pub conf_lse: Vec<f32>,
 }
 
 /// The voxel coordinates of `points: [M, 3]`.
@@ -100,11 +104,13 @@ pub fn voxelize(points: &[f32], feats: &[f32], conf: &[f32], voxel_size: f32) ->
             fused[f * v + c] += feats[f * p + c] * w;
         }
     }
+    let conf_lse = cmax.iter().zip(&denom).map(|(m, d)| m + d.ln()).collect();
     Ok(Voxelized {
         unique,
         inverse,
         counts,
         means,
         feats: fused,
+        conf_lse,
     })
 }

@@ -1,0 +1,196 @@
+//! The whole NemoSplat network (paper, Fig. 2): the geometry estimator's shared tokens feed the
+//! Gaussian head, the disentangler and the media head. One frame at a time through the
+//! streaming aggregator ([`NemoSplatNet::step`]), so memory stays bounded on long videos.
+//!
+//! Checkpoint layout: the geometry estimator under its StreamVGGT names (`aggregator.`,
+//! `camera_head.`, `depth_head.`), then `gaussian_param_head.` (AnySplat's head, whose
+//! checkpoint names it `encoder.gaussian_param_head.`), `disentangler.` and `media_head.`.
+
+use crate::aggregator::CachePolicy;
+use crate::camera_head::CameraStream;
+use crate::checkpoint::{Source, Vb};
+use crate::config::GeometryConfig;
+use crate::disentangler::{Disentangler, DisentanglerConfig, FusionConfig};
+use crate::gaussian_head::{GaussianHead, GaussianHeadConfig};
+use crate::geometry::{GeometryNet, GeometryStream};
+use crate::media_head::{MediaHead, MediaHeadConfig};
+use crate::{ModelError, Result};
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+/// A named configuration of the whole network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NemoSplatConfig {
+    pub name: String,
+    pub geometry: GeometryConfig,
+    pub gaussian_head: GaussianHeadConfig,
+    pub disentangler: DisentanglerConfig,
+    pub media: MediaHeadConfig,
+    pub fusion: FusionConfig,
+}
+
+impl NemoSplatConfig {
+    /// `tiny`, `small` or `full`.
+    pub fn preset(name: &str) -> Option<Self> {
+        let geometry = GeometryConfig::preset(name)?;
+        let d = geometry.dpt.clone();
+        let (gs, dis, media) = match name {
+            "full" => (
+                GaussianHeadConfig::anysplat(),
+                DisentanglerConfig {
+                    features: 128,
+                    out_channels: [128, 256, 512, 512],
+                    layer_idx: d.layer_idx,
+                    head_features: 64,
+                    embed_dim: 384,
+                },
+                MediaHeadConfig {
+                    features: 64,
+                    out_channels: [64, 128, 256, 256],
+                    layer_idx: d.layer_idx,
+                    head_features: 32,
+                },
+            ),
+            _ => (
+                GaussianHeadConfig {
+                    features: d.features,
+                    out_channels: d.out_channels,
+                    layer_idx: d.layer_idx,
+                    head_features_1: d.features / 2,
+                    head_features_2: d.features / 2,
+                    sh_degree: 4,
+                },
+                DisentanglerConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 2).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 16,
+                    embed_dim: 384,
+                },
+                MediaHeadConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 4).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 8,
+                },
+            ),
+        };
+        Some(NemoSplatConfig {
+            name: name.into(),
+            geometry,
+            gaussian_head: gs,
+            disentangler: dis,
+            media,
+            fusion: FusionConfig::default(),
+        })
+    }
+}
+
+/// The network.
+#[derive(Clone, Debug)]
+pub struct NemoSplatNet {
+    pub config: NemoSplatConfig,
+    pub geometry: GeometryNet,
+    pub gaussian_head: GaussianHead,
+    pub disentangler: Disentangler,
+    pub media_head: MediaHead,
+}
+
+/// Everything predicted for one frame, as plain arrays at the model-input size `h x w`.
+#[derive(Clone, Debug)]
+pub struct FrameOutput {
+    pub height: usize,
+    pub width: usize,
+    pub pose_enc: [f32; 9],
+    /// `[h, w]`.
+    pub depth: Vec<f32>,
+    pub depth_conf: Vec<f32>,
+    /// `[h, w]` after the prompt fusion (or `P_dyn` without a prompt).
+    pub dynamic_prob: Vec<f32>,
+    pub water_prob: Vec<f32>,
+    /// `[C, h, w]` raw Gaussian channels (C = 84 for SH degree 4).
+    pub raw_gaussians: Vec<f32>,
+    /// `[h, w, 3]`.
+    pub beta_d: Vec<f32>,
+    pub beta_b: Vec<f32>,
+    pub b_inf: [f32; 3],
+}
+
+fn vec1(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.flatten_all()?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1()?)
+}
+
+impl NemoSplatNet {
+    /// Builds the network from a parameter source.
+    pub fn from_source(src: &dyn Source, config: &NemoSplatConfig) -> Result<Self> {
+        let vb = Vb::new(src);
+        let g = &config.geometry;
+        let d = 2 * g.embed_dim;
+        Ok(NemoSplatNet {
+            geometry: GeometryNet::from_source(src, g)?,
+            gaussian_head: GaussianHead::load(
+                &vb.pp("gaussian_param_head"),
+                d,
+                &config.gaussian_head,
+                g.patch_size,
+            )?,
+            disentangler: Disentangler::load(
+                &vb.pp("disentangler"),
+                d,
+                &config.disentangler,
+                g.patch_size,
+            )?,
+            media_head: MediaHead::load(&vb.pp("media_head"), d, &config.media, g.patch_size)?,
+            config: config.clone(),
+        })
+    }
+
+    /// A fresh streaming state.
+    pub fn stream(&self, policy: CachePolicy) -> GeometryStream {
+        self.geometry.stream(CameraStream::PerIteration, policy)
+    }
+
+    /// One frame `image: [1, 3, h, w]` in [0, 1]; `text`: the unit prompt embedding, if any.
+    pub fn step(
+        &self,
+        image: &Tensor,
+        st: &mut GeometryStream,
+        text: Option<&Tensor>,
+    ) -> Result<FrameOutput> {
+        let (_, _, h, w) = image.dims4()?;
+        let g = self.geometry.stream_step(image, st)?;
+        let start = self.config.geometry.patch_start();
+        let images = image.unsqueeze(0)?;
+        let raw = self.gaussian_head.forward(&g.tokens, &images, start)?;
+        let dis = self.disentangler.forward(&g.tokens, &images, start)?;
+        let media = self.media_head.forward(&g.tokens, start, h, w)?;
+        let p_dyn = vec1(&dis.dynamic_prob)?;
+        let p_sem = match text {
+            Some(t) => Some(vec1(&self.disentangler.semantic(&dis.embedding, t)?)?),
+            None => None,
+        };
+        let dynamic_prob =
+            crate::disentangler::fuse_logits(&p_dyn, p_sem.as_deref(), &self.config.fusion);
+        let pe = vec1(g.pose_enc()?)?;
+        let pose_enc: [f32; 9] = pe
+            .as_slice()
+            .try_into()
+            .map_err(|_| ModelError::Invalid(format!("pose encoding has {} values", pe.len())))?;
+        let b = vec1(&media.b_inf)?;
+        Ok(FrameOutput {
+            height: h,
+            width: w,
+            pose_enc,
+            depth: vec1(&g.depth)?,
+            depth_conf: vec1(&g.depth_conf)?,
+            dynamic_prob,
+            water_prob: vec1(&dis.water_prob)?,
+            raw_gaussians: vec1(&raw)?,
+            beta_d: vec1(&media.beta_d)?,
+            beta_b: vec1(&media.beta_b)?,
+            b_inf: [b[0], b[1], b[2]],
+        })
+    }
+}

@@ -1,0 +1,277 @@
+//! Reconstruction from the network: frames stream through `NemoSplatNet` one at a time (bounded
+//! key/value cache), each frame's per-pixel Gaussians are unprojected from the predicted depth
+//! and pose (AnySplat's integer pixel convention, which its head was trained with), split by the
+//! fused dynamic probability and the water mask, and the static ones are voxel-fused in passes
+//! (log-sum-exp confidences carry over, so memory follows the scene, not the video length).
+//! Outputs are resampled to the original frame size.
+
+use crate::outputs::{FramePrediction, Reconstruction};
+use crate::{PipelineError, Result};
+use candle_core::{Device, Tensor};
+use nemosplat_data::format::Intrinsics;
+use nemosplat_data::{FrameSelect, Input};
+use nemosplat_medium::Medium;
+use nemosplat_model::aggregator::CachePolicy;
+use nemosplat_model::interp::bilinear_resize;
+use nemosplat_model::nemosplat::NemoSplatNet;
+use nemosplat_model::pose::decode;
+use nemosplat_model::preprocess::preprocess;
+use nemosplat_scene::gaussian::GaussianSet;
+use nemosplat_scene::partition::{roles, select, PixelRole};
+use nemosplat_scene::scene4d::{Scene4D, SceneFrame};
+use nemosplat_scene::unproject::{unproject, PixelCentre};
+use nemosplat_scene::voxel::voxelize;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Settings of a network reconstruction.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NetworkConfig {
+    pub cache: CachePolicy,
+    pub tau: f32,
+    /// Static voxel edge as a fraction of the first frame's median depth (depth has no metric
+    /// scale; AnySplat's 0.002 is for its normalised scenes).
+    pub voxel_rel: f32,
+    /// Fuse the accumulated static points every this many frames.
+    pub fuse_every: usize,
+    pub stride: usize,
+    pub max_frames: Option<usize>,
+    /// Depth given to open water in the formation model, in multiples of the median depth.
+    pub water_depth_rel: f32,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        NetworkConfig {
+            cache: CachePolicy::Window { recent: 16 },
+            tau: nemosplat_scene::partition::DEFAULT_TAU,
+            voxel_rel: 0.004,
+            fuse_every: 8,
+            stride: 1,
+            max_frames: None,
+            water_depth_rel: 30.0,
+        }
+    }
+}
+
+fn model_err(e: nemosplat_model::ModelError) -> PipelineError {
+    PipelineError::Invalid(format!("network: {e}"))
+}
+
+/// Resamples `[h, w, c]` maps to `[H, W, c]` (bilinear, align_corners).
+fn resample(v: &[f32], h: usize, w: usize, c: usize, oh: usize, ow: usize) -> Result<Vec<f32>> {
+    if (h, w) == (oh, ow) {
+        return Ok(v.to_vec());
+    }
+    let t = Tensor::from_slice(v, (1, h, w, c), &Device::Cpu)
+        .map_err(|e| PipelineError::Invalid(e.to_string()))?;
+    let t = t
+        .permute((0, 3, 1, 2))
+        .and_then(|t| t.contiguous())
+        .map_err(|e| PipelineError::Invalid(e.to_string()))?;
+    let r = bilinear_resize(&t, oh, ow).map_err(model_err)?;
+    r.permute((0, 2, 3, 1))
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1())
+        .map_err(|e| PipelineError::Invalid(e.to_string()))
+}
+
+struct StaticPool {
+    pts: Vec<f32>,
+    feats: Vec<f32>,
+    conf: Vec<f32>,
+}
+
+impl StaticPool {
+    fn fuse(&mut self, voxel: f32) -> Result<()> {
+        if self.conf.is_empty() {
+            return Ok(());
+        }
+        let v = voxelize(&self.pts, &self.feats, &self.conf, voxel)?;
+        self.pts = v.means;
+        self.feats = v.feats;
+        self.conf = v.conf_lse;
+        Ok(())
+    }
+}
+
+/// Runs the network over `input` and builds the reconstruction. `text`: the unit prompt
+/// embedding. `progress(frames_done)`.
+pub fn reconstruct(
+    input: &Input,
+    net: &NemoSplatNet,
+    text: Option<&Tensor>,
+    cfg: &NetworkConfig,
+    mut progress: impl FnMut(usize),
+) -> Result<Reconstruction> {
+    let gcfg = &net.config.geometry;
+    let sh = net.config.gaussian_head.sh_degree;
+    let ch = net.config.gaussian_head.output_dim();
+    let mut st = net.stream(cfg.cache);
+    let mut pool = StaticPool {
+        pts: Vec::new(),
+        feats: Vec::new(),
+        conf: Vec::new(),
+    };
+    let (mut frames, mut dynamic, mut scene_frames) = (Vec::new(), Vec::new(), Vec::new());
+    let mut voxel = None;
+    let mut size = (0usize, 0usize);
+    let mut failure: Option<PipelineError> = None;
+    let (mut t_net, mut t_scene) = (0.0f64, 0.0f64);
+    let select_frames = FrameSelect {
+        stride: cfg.stride,
+        max_frames: cfg.max_frames,
+    };
+    let mut median_depth = 1.0f32;
+    let n = input.for_each_frame(select_frames, |f| {
+        let mut run = || -> Result<()> {
+            let (hh, ww) = (f.rgb.height, f.rgb.width);
+            size = (hh, ww);
+            let t0 = Instant::now();
+            let (x, info) = preprocess(&[&f.rgb.data], hh, ww, gcfg.input_width, gcfg.patch_size, &Device::Cpu).map_err(model_err)?;
+            let out = net.step(&x, &mut st, text).map_err(model_err)?;
+            t_net += t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let (h, w) = (out.height, out.width);
+            // A field of view the ReLU clipped to 0 (or beyond pi) has no pinhole camera; keep
+            // it in a usable range (the reference would divide by zero).
+            let mut enc = out.pose_enc;
+            for v in &mut enc[7..9] {
+                if !(v.is_finite() && *v >= 0.05 && *v <= 3.0) {
+                    tracing::warn!(fov = *v, frame = %f.name, "field of view clamped to [0.05, 3.0] rad");
+                    *v = if v.is_finite() { v.clamp(0.05, 3.0) } else { 1.0 };
+                }
+            }
+            let cam = decode(&enc, h, w);
+            let k_in = cam.intrinsics;
+            let k0 = info.intrinsics_in_original(k_in);
+            let pose3 = cam.cam_from_world.map(|r| r.map(|v| v as f32));
+            let kf = k_in.map(|v| v as f32);
+            let means = unproject(&out.depth, w, h, kf, &pose3, PixelCentre::Integer)?;
+            let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
+            let r = roles(&out.dynamic_prob, &water, cfg.tau)?;
+            if voxel.is_none() {
+                let mut d: Vec<f32> = out.depth.iter().zip(&water).filter(|(_, &wt)| !wt).map(|(&d, _)| d).collect();
+                d.sort_by(|a, b| a.total_cmp(b));
+                median_depth = d.get(d.len() / 2).copied().unwrap_or(1.0).max(1e-6);
+                voxel = Some(cfg.voxel_rel * median_depth);
+            }
+            let np = h * w;
+            let pixel = |p: usize| -> Vec<f32> { (0..ch - 1).map(|c| out.raw_gaussians[c * np + p]).collect() };
+            for p in select(&r, PixelRole::Static) {
+                pool.pts.extend_from_slice(&means[3 * p..3 * p + 3]);
+                pool.feats.extend(pixel(p));
+                pool.conf.push(out.raw_gaussians[(ch - 1) * np + p]);
+            }
+            let dp = select(&r, PixelRole::Dynamic);
+            let (mut dm, mut draw) = (Vec::new(), Vec::new());
+            for &p in &dp {
+                dm.extend_from_slice(&means[3 * p..3 * p + 3]);
+                draw.extend(pixel(p));
+            }
+            dynamic.push(GaussianSet::activate(&dm, &draw, sh, 0.0)?);
+            if frames.len() % cfg.fuse_every.max(1) == cfg.fuse_every.max(1) - 1 {
+                pool.fuse(voxel.unwrap_or(0.01))?;
+            }
+            // Per-frame maps at the original size.
+            let depth = resample(&out.depth, h, w, 1, hh, ww)?;
+            let conf = resample(&out.depth_conf, h, w, 1, hh, ww)?;
+            let dyn_prob = resample(&out.dynamic_prob, h, w, 1, hh, ww)?;
+            let water_o: Vec<bool> = resample(&out.water_prob, h, w, 1, hh, ww)?.iter().map(|&p| p >= 0.5).collect();
+            let medium = Medium {
+                width: ww,
+                height: hh,
+                beta_d: resample(&out.beta_d, h, w, 3, hh, ww)?,
+                beta_b: resample(&out.beta_b, h, w, 3, hh, ww)?,
+                b_inf: out.b_inf,
+            };
+            let mut m4 = [[0.0f64; 4]; 4];
+            m4[..3].copy_from_slice(&cam.cam_from_world);
+            m4[3][3] = 1.0;
+            let intr = Intrinsics { fx: k0[0], fy: k0[1], cx: k0[2], cy: k0[3] };
+            let camera = nemosplat_splat::CameraFile {
+                width: ww,
+                height: hh,
+                fx: k0[0],
+                fy: k0[1],
+                cx: k0[2],
+                cy: k0[3],
+                cam_from_world: m4,
+                near: 0.01,
+                far: 1e10,
+            }
+            .to_camera();
+            scene_frames.push(SceneFrame { camera, stamp: f.stamp, medium: Some(medium.clone()) });
+            frames.push(FramePrediction {
+                name: f.name.clone(),
+                stamp: f.stamp,
+                cam_from_world: m4,
+                intrinsics: intr,
+                depth,
+                confidence: Some(conf),
+                dynamic_prob: dyn_prob,
+                water: water_o,
+                medium,
+            });
+            t_scene += t1.elapsed().as_secs_f64();
+            progress(frames.len());
+            Ok(())
+        };
+        run().map_err(|e| {
+            let msg = e.to_string();
+            failure = Some(e);
+            nemosplat_data::DataError::Invalid(msg)
+        })
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    n?;
+    let t2 = Instant::now();
+    pool.fuse(voxel.unwrap_or(0.01))?;
+    let static_set = if pool.conf.is_empty() {
+        GaussianSet::default()
+    } else {
+        // Fused raw channels activate as in AnySplat.
+        GaussianSet::activate(&pool.pts, &pool.feats, sh, 0.0)?
+    };
+    t_scene += t2.elapsed().as_secs_f64();
+    let name = input
+        .path()
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "reconstruction".into());
+    let fps = if frames.len() > 1 {
+        (frames.len() - 1) as f64 / (frames[frames.len() - 1].stamp - frames[0].stamp).max(1e-9)
+    } else {
+        1.0
+    };
+    Ok(Reconstruction {
+        name,
+        width: size.1,
+        height: size.0,
+        fps,
+        depth_units: "relative".into(),
+        tau: cfg.tau,
+        frames,
+        scene: Scene4D {
+            static_set,
+            dynamic,
+            frames: scene_frames,
+            water_depth: cfg.water_depth_rel * median_depth,
+        },
+        novel_views: Vec::new(),
+        provenance: serde_json::json!({
+            "mode": "network",
+            "model": net.config.name,
+            "input": input.path().display().to_string(),
+            "config": cfg,
+            "prompt": text.is_some(),
+            "version": env!("CARGO_PKG_VERSION"),
+        }),
+        timings: vec![
+            ("network".into(), t_net),
+            ("scene (unproject, partition, fusion)".into(), t_scene),
+        ],
+    })
+}
