@@ -123,9 +123,6 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     let Some(model) = &a.model else {
         bail!("no trained NemoSplat model ships yet: pass --model PATH (a checkpoint), --model small (random weights, to test the pipeline) or --oracle GT_DIR");
     };
-    if a.prompt.is_some() {
-        bail!("--prompt needs the MiniLM text encoder, which is not in this build yet");
-    }
     // Check the input before any output is touched.
     let input = nemosplat_data::Input::open(&a.input)
         .with_context(|| format!("reading {}", a.input.display()))?;
@@ -159,6 +156,32 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
             net
         }
     };
+    let text = match &a.prompt {
+        None => None,
+        Some(p) => {
+            use nemosplat_model::text::{MiniLm, TextEncoder};
+            let dir = MiniLm::default_dir();
+            let enc = MiniLm::load(&dir).with_context(|| {
+                format!(
+                    "loading the MiniLM text encoder from {} (run scripts/fetch_minilm.sh)",
+                    dir.display()
+                )
+            })?;
+            if enc.dim() != cfg.disentangler.embed_dim {
+                bail!(
+                    "text encoder width {} differs from the disentangler's {}",
+                    enc.dim(),
+                    cfg.disentangler.embed_dim
+                );
+            }
+            let v = enc.encode(p)?;
+            Some(candle_core::Tensor::from_vec(
+                v,
+                enc.dim(),
+                &candle_core::Device::Cpu,
+            )?)
+        }
+    };
     let load_s = t0.elapsed().as_secs_f64();
     let ncfg = NetworkConfig {
         cache: nemosplat_model::CachePolicy::Window { recent: a.window },
@@ -167,7 +190,12 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         ..NetworkConfig::default()
     };
     let bar = crate::progress::bar("frames");
-    let mut rec = network::reconstruct(&input, &net, None, &ncfg, |n| bar.set_position(n as u64))?;
+    let mut rec = network::reconstruct(&input, &net, text.as_ref(), &ncfg, |n| {
+        bar.set_position(n as u64)
+    })?;
+    if let Some(p) = &a.prompt {
+        rec.provenance["prompt_text"] = serde_json::json!(p);
+    }
     bar.finish_and_clear();
     rec.timings.insert(0, ("load model".into(), load_s));
     let n = rec.frames.len();

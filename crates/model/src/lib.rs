@@ -28,6 +28,7 @@ pub mod nemosplat;
 pub mod ops;
 pub mod pose;
 pub mod preprocess;
+pub mod text;
 pub mod tokenizer;
 
 pub use aggregator::CachePolicy;

@@ -1,0 +1,130 @@
+//! `nemosplat reconstruct` through the binary: the network path (seeded random `tiny` weights)
+//! and the oracle path run end to end on a short synthetic sequence, write every listed output,
+//! and `nemosplat eval` scores the result against the ground truth; a bad input fails before
+//! anything is written.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::Command;
+
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_nemosplat"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "nemosplat {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn network_and_oracle_reconstructions_run_end_to_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let gt = tmp.path().join("gt");
+    ok(&[
+        "synth",
+        "--preset",
+        "coral",
+        "--frames",
+        "4",
+        "--size",
+        "112x84",
+        "--out",
+        &s(&gt),
+    ]);
+    let net = tmp.path().join("net");
+    let msg = ok(&["reconstruct", &s(&gt), "--model", "tiny", "--out", &s(&net)]);
+    assert!(
+        msg.contains("s/frame") && msg.contains("peak heap"),
+        "{msg}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(net.join("summary.json")).unwrap()).unwrap();
+    for o in summary["summary"]["outputs"].as_array().unwrap() {
+        assert!(net.join(o.as_str().unwrap()).exists(), "{o} written");
+    }
+    assert_eq!(summary["provenance"]["mode"], "network", "provenance");
+    let md = ok(&[
+        "eval",
+        "--pred",
+        &s(&net),
+        "--gt",
+        &s(&gt),
+        "--lpips",
+        "none",
+        "--split",
+        "frames",
+        "--out",
+        &s(&tmp.path().join("e")),
+    ]);
+    assert!(
+        md.contains("| Metrics |"),
+        "eval reads the reconstruction: {md}"
+    );
+
+    let prompted = tmp.path().join("prompted");
+    let msg = ok(&[
+        "reconstruct",
+        &s(&gt),
+        "--model",
+        "tiny",
+        "--prompt",
+        "fish",
+        "--out",
+        &s(&prompted),
+    ]);
+    assert!(msg.contains("s/frame"), "{msg}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(prompted.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        summary["provenance"]["prompt_text"], "fish",
+        "prompt recorded"
+    );
+
+    let orc = tmp.path().join("oracle");
+    let msg = ok(&[
+        "reconstruct",
+        &s(&gt),
+        "--oracle",
+        &s(&gt),
+        "--out",
+        &s(&orc),
+    ]);
+    assert!(msg.contains("oracle: re-rendered I_obs"), "{msg}");
+    assert!(
+        orc.join("heldout/static/000000.png").exists(),
+        "novel views"
+    );
+
+    // Bad input: nothing is written.
+    let bad = tmp.path().join("bad");
+    let o = run(&[
+        "reconstruct",
+        "/no/such/video.mp4",
+        "--model",
+        "tiny",
+        "--out",
+        &s(&bad),
+    ]);
+    assert!(!o.status.success(), "missing input fails");
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("/no/such/video.mp4"),
+        "names the input"
+    );
+    assert!(!bad.exists(), "no output for a bad input");
+    let o = run(&["reconstruct", &s(&gt), "--out", &s(&bad)]);
+    assert!(
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--model"),
+        "no model named"
+    );
+    assert!(!bad.exists(), "no output without a model");
+}
