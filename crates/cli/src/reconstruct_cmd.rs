@@ -43,10 +43,10 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = 0.01)]
     pub voxel_size: f32,
     /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.25)]
     pub voxel_sigma: f32,
     /// Gaussian size in pixels of footprint, in oracle mode.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]

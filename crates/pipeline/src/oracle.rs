@@ -41,8 +41,8 @@ impl Default for OracleConfig {
     fn default() -> Self {
         OracleConfig {
             voxel_size: 0.01,
-            footprint_px: 0.5,
-            voxel_sigma: 0.5,
+            footprint_px: 0.2,
+            voxel_sigma: 0.25,
             opacity: 0.995,
             tau: DEFAULT_TAU,
             edge_rel_depth: 0.03,
