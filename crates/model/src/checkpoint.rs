@@ -236,3 +236,33 @@ pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
     }
     Err(err(format!("cannot read a PyTorch state dict: {last}")))
 }
+
+/// Parameters from several sources by key prefix: a key under `prefix` is looked up in the
+/// source as `source_prefix` + the rest (e.g. NemoSplat's `gaussian_param_head.` in an AnySplat
+/// checkpoint's `encoder.gaussian_param_head.`). The first matching rule wins; a final rule with
+/// an empty prefix catches the rest.
+pub struct Composite<'a> {
+    pub rules: Vec<(String, String, &'a dyn Source)>,
+}
+
+impl std::fmt::Debug for Composite<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r: Vec<(&str, &str)> = self
+            .rules
+            .iter()
+            .map(|(a, b, _)| (a.as_str(), b.as_str()))
+            .collect();
+        write!(f, "Composite({r:?})")
+    }
+}
+
+impl Source for Composite<'_> {
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        for (prefix, src_prefix, src) in &self.rules {
+            if let Some(rest) = key.strip_prefix(prefix.as_str()) {
+                return src.get(&format!("{src_prefix}{rest}"), shape);
+            }
+        }
+        Err(ModelError::Invalid(format!("no source for key `{key}`")))
+    }
+}

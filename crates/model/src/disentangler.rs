@@ -155,3 +155,23 @@ impl Disentangler {
 pub fn candle_nn_sigmoid(x: &Tensor) -> Result<Tensor> {
     Ok((x.neg()?.exp()? + 1.0)?.recip()?)
 }
+
+/// The water loss's boundary-proximity weight `W_bound` (paper, Promptable Dynamic
+/// Disentangler: "penalize predictions near image edges"): `1 + lambda exp(-d / sigma)` with `d`
+/// the distance in pixels from the pixel centre to the nearest image border and
+/// `sigma = sigma_frac * min(H, W)`. Open water touches the frame's border, where the DPT
+/// features see the least context; the weight puts the loss there. `[H, W]`.
+pub fn boundary_weight(height: usize, width: usize, lambda: f32, sigma_frac: f32) -> Vec<f32> {
+    let sigma = (sigma_frac * height.min(width) as f32).max(1e-3);
+    let mut w = Vec::with_capacity(height * width);
+    for y in 0..height {
+        for x in 0..width {
+            let d = (x as f32 + 0.5)
+                .min(width as f32 - x as f32 - 0.5)
+                .min(y as f32 + 0.5)
+                .min(height as f32 - y as f32 - 0.5);
+            w.push(1.0 + lambda * (-d / sigma).exp());
+        }
+    }
+    w
+}

@@ -33,7 +33,7 @@ pub mod tokenizer;
 
 pub use aggregator::CachePolicy;
 pub use camera_head::CameraStream;
-pub use checkpoint::{Checkpoint, RandomInit, ShapeRecorder, Source, Vb};
+pub use checkpoint::{Checkpoint, Composite, RandomInit, ShapeRecorder, Source, Vb};
 pub use config::GeometryConfig;
 pub use error::{ModelError, Result};
 pub use geometry::{GeometryNet, GeometryOutput, GeometryStream};

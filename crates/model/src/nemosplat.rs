@@ -51,6 +51,30 @@ impl NemoSplatConfig {
                     head_features: 32,
                 },
             ),
+            // The AnySplat fixture's tiny head, so its weights load into `tiny`.
+            "tiny" => (
+                GaussianHeadConfig {
+                    features: 32,
+                    out_channels: [8, 16, 32, 32],
+                    layer_idx: d.layer_idx,
+                    head_features_1: 16,
+                    head_features_2: 16,
+                    sh_degree: 4,
+                },
+                DisentanglerConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 2).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 16,
+                    embed_dim: 384,
+                },
+                MediaHeadConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 4).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 8,
+                },
+            ),
             _ => (
                 GaussianHeadConfig {
                     features: d.features,

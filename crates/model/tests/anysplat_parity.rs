@@ -157,3 +157,56 @@ fn anysplat_head_parameters_equal_the_checkpoint_manifest() {
         "AnySplat head keys and shapes"
     );
 }
+
+#[test]
+fn streamvggt_and_anysplat_checkpoints_load_into_the_whole_network() {
+    use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
+    use nemosplat_model::{Composite, RandomInit};
+    let j = gs_cases().into_iter().next().unwrap();
+    let name = j["name"].as_str().unwrap();
+    let gs = Checkpoint::from_tensors(
+        "anysplat",
+        load(&anysplat_dir().join(format!("{name}.safetensors"))),
+        DType::F32,
+    )
+    .strip_prefix("weights");
+    let inp_map = load(&anysplat_dir().join("../streamvggt/tiny_batch.safetensors"));
+    let geo =
+        Checkpoint::from_tensors("streamvggt", inp_map.clone(), DType::F32).strip_prefix("weights");
+    let rest = RandomInit {
+        seed: 1,
+        dtype: DType::F32,
+        device: candle_core::Device::Cpu,
+    };
+    let src = Composite {
+        rules: vec![
+            (
+                "gaussian_param_head.".into(),
+                "encoder.gaussian_param_head.".into(),
+                &gs,
+            ),
+            ("aggregator.".into(), "aggregator.".into(), &geo),
+            ("camera_head.".into(), "camera_head.".into(), &geo),
+            ("depth_head.".into(), "depth_head.".into(), &geo),
+            ("".into(), "".into(), &rest),
+        ],
+    };
+    let net = NemoSplatNet::from_source(&src, &NemoSplatConfig::preset("tiny").unwrap()).unwrap();
+    gs.finish(&[]).unwrap();
+    geo.finish(&["point_head.", "track_head."]).unwrap();
+    // End to end from the images through our aggregator and the loaded head.
+    let images = inp_map["input.images"].clone();
+    let out = net.geometry.forward_batch(&images).unwrap();
+    let raw = net.gaussian_head.forward(&out.tokens, &images, 5).unwrap();
+    let t = load(&anysplat_dir().join(format!("{name}.safetensors")));
+    for f in 0..images.dim(1).unwrap() {
+        let got = raw.narrow(1, f, 1).unwrap().squeeze(1).unwrap();
+        check(
+            &format!("e2e raw_gs.frame{f}"),
+            &got,
+            &t[&format!("output.raw_gs.frame{f}")],
+            1.5e-4,
+            0.0,
+        );
+    }
+}
