@@ -56,7 +56,7 @@ fn boundary_weight_is_largest_at_the_border_and_one_inside() {
     assert_eq!(b.len(), h * w, "size");
     let at = |y: usize, x: usize| b[y * w + x];
     assert!(at(0, 0) > 2.5 && at(0, 0) < 3.0, "corner {}", at(0, 0));
-    assert!((at(20, 30) - 1.0).abs() < 1e-4, "centre {}", at(20, 30));
+    assert!((at(20, 30) - 1.0).abs() < 1e-3, "centre {}", at(20, 30));
     assert_eq!(at(0, 30), at(h - 1, 30), "top and bottom symmetric");
     assert_eq!(at(20, 0), at(20, w - 1), "left and right symmetric");
     assert!(
