@@ -30,6 +30,11 @@ pub struct ReconstructArgs {
     /// Text prompt for the dynamic mask (e.g. "fish").
     #[arg(long)]
     pub prompt: Option<String>,
+    /// Embed the prompt with CLIP's text tower from this Hugging Face folder (model.safetensors,
+    /// config.json, vocab.json, merges.txt) instead of the default MiniLM; the disentangler's
+    /// embedding width follows the encoder.
+    #[arg(long)]
+    pub clip: Option<PathBuf>,
     /// Recent frames kept in the streaming cache (besides frame 0).
     #[arg(long, default_value_t = 16)]
     pub window: usize,
@@ -130,9 +135,31 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         Some(_) => (model.clone(), None),
         None => (a.config.clone(), Some(PathBuf::from(model))),
     };
-    let Some(cfg) = NemoSplatConfig::preset(&cfg_name) else {
+    let Some(mut cfg) = NemoSplatConfig::preset(&cfg_name) else {
         bail!("unknown configuration {cfg_name:?} (tiny, small, full)");
     };
+    use nemosplat_model::text::{ClipText, MiniLm, TextEncoder};
+    let encoder: Option<Box<dyn TextEncoder>> = match (&a.prompt, &a.clip) {
+        (None, _) => None,
+        (Some(_), Some(dir)) => {
+            Some(Box::new(ClipText::load(dir).with_context(|| {
+                format!("loading CLIP's text tower from {}", dir.display())
+            })?))
+        }
+        (Some(_), None) => {
+            let dir = MiniLm::default_dir();
+            Some(Box::new(MiniLm::load(&dir).with_context(|| {
+                format!(
+                    "loading the MiniLM text encoder from {} (run scripts/fetch_minilm.sh)",
+                    dir.display()
+                )
+            })?))
+        }
+    };
+    if let Some(e) = &encoder {
+        // The embedding width follows the encoder.
+        cfg.disentangler.embed_dim = e.dim();
+    }
     let t0 = std::time::Instant::now();
     let net = match &path {
         None => {
@@ -156,31 +183,13 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
             net
         }
     };
-    let text = match &a.prompt {
-        None => None,
-        Some(p) => {
-            use nemosplat_model::text::{MiniLm, TextEncoder};
-            let dir = MiniLm::default_dir();
-            let enc = MiniLm::load(&dir).with_context(|| {
-                format!(
-                    "loading the MiniLM text encoder from {} (run scripts/fetch_minilm.sh)",
-                    dir.display()
-                )
-            })?;
-            if enc.dim() != cfg.disentangler.embed_dim {
-                bail!(
-                    "text encoder width {} differs from the disentangler's {}",
-                    enc.dim(),
-                    cfg.disentangler.embed_dim
-                );
-            }
-            let v = enc.encode(p)?;
-            Some(candle_core::Tensor::from_vec(
-                v,
-                enc.dim(),
-                &candle_core::Device::Cpu,
-            )?)
-        }
+    let text = match (&a.prompt, &encoder) {
+        (Some(p), Some(enc)) => Some(candle_core::Tensor::from_vec(
+            enc.encode(p)?,
+            enc.dim(),
+            &candle_core::Device::Cpu,
+        )?),
+        _ => None,
     };
     let load_s = t0.elapsed().as_secs_f64();
     let ncfg = NetworkConfig {

@@ -300,3 +300,307 @@ impl TextEncoder for MiniLm {
         Ok(v.iter().map(|x| x / norm).collect())
     }
 }
+
+/// CLIP's byte-level BPE tokenizer (`vocab.json` + `merges.txt` of a Hugging Face CLIP folder):
+/// lower case, words split as CLIP's pattern does (letters, single digits, other non-space runs,
+/// English contractions), bytes mapped to printable characters, `</w>` marking word ends,
+/// `<|startoftext|> ... <|endoftext|>`.
+#[derive(Clone, Debug)]
+pub struct ClipTokenizer {
+    vocab: HashMap<String, u32>,
+    ranks: HashMap<(String, String), usize>,
+    byte_char: Vec<char>,
+    pub sot: u32,
+    pub eot: u32,
+}
+
+fn bytes_to_unicode() -> Vec<char> {
+    let mut bs: Vec<u32> = (b'!' as u32..=b'~' as u32)
+        .chain(0xA1..=0xAC)
+        .chain(0xAE..=0xFF)
+        .collect();
+    let mut cs = bs.clone();
+    let mut n = 0;
+    for b in 0..256u32 {
+        if !bs.contains(&b) {
+            bs.push(b);
+            cs.push(256 + n);
+            n += 1;
+        }
+    }
+    let mut table = vec![' '; 256];
+    for (b, c) in bs.iter().zip(&cs) {
+        table[*b as usize] = char::from_u32(*c).unwrap_or(' ');
+    }
+    table
+}
+
+fn clip_words(text: &str) -> Vec<String> {
+    let t = text.to_lowercase();
+    let chars: Vec<char> = t.chars().collect();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < chars.len() {
+        let c = chars[i];
+        if c.is_whitespace() {
+            i += 1;
+            continue;
+        }
+        if c == '\'' {
+            let rest: String = chars[i..chars.len().min(i + 3)].iter().collect();
+            if let Some(m) = ["'re", "'ve", "'ll", "'s", "'t", "'m", "'d"]
+                .iter()
+                .find(|m| rest.starts_with(*m))
+            {
+                out.push(m.to_string());
+                i += m.chars().count();
+                continue;
+            }
+        }
+        let j = if c.is_alphabetic() {
+            let mut j = i;
+            while j < chars.len() && chars[j].is_alphabetic() {
+                j += 1;
+            }
+            j
+        } else if c.is_numeric() {
+            i + 1
+        } else {
+            let mut j = i;
+            while j < chars.len() && !chars[j].is_whitespace() && !chars[j].is_alphanumeric() {
+                j += 1;
+            }
+            j
+        };
+        out.push(chars[i..j].iter().collect());
+        i = j;
+    }
+    out
+}
+
+impl ClipTokenizer {
+    /// Reads `vocab.json` and `merges.txt` from `dir`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let err = |p: &Path, m: String| ModelError::Checkpoint {
+            path: p.display().to_string(),
+            msg: m,
+        };
+        let vp = dir.join("vocab.json");
+        let vocab: HashMap<String, u32> = std::fs::read_to_string(&vp)
+            .map_err(|e| err(&vp, e.to_string()))
+            .and_then(|t| serde_json::from_str(&t).map_err(|e| err(&vp, e.to_string())))?;
+        let mp = dir.join("merges.txt");
+        let merges = std::fs::read_to_string(&mp).map_err(|e| err(&mp, e.to_string()))?;
+        let mut ranks = HashMap::new();
+        for (i, l) in merges
+            .lines()
+            .filter(|l| !l.starts_with("#version") && !l.trim().is_empty())
+            .enumerate()
+        {
+            let (a, b) = l
+                .split_once(' ')
+                .ok_or_else(|| err(&mp, format!("bad merge line {l:?}")))?;
+            ranks.insert((a.to_string(), b.to_string()), i);
+        }
+        let id = |t: &str| {
+            vocab
+                .get(t)
+                .copied()
+                .ok_or_else(|| err(&vp, format!("no {t}")))
+        };
+        Ok(ClipTokenizer {
+            sot: id("<|startoftext|>")?,
+            eot: id("<|endoftext|>")?,
+            vocab,
+            ranks,
+            byte_char: bytes_to_unicode(),
+        })
+    }
+
+    fn bpe(&self, word: &str) -> Vec<String> {
+        let mut parts: Vec<String> = word
+            .bytes()
+            .map(|b| self.byte_char[b as usize].to_string())
+            .collect();
+        if let Some(last) = parts.last_mut() {
+            last.push_str("</w>");
+        }
+        loop {
+            let best = parts
+                .windows(2)
+                .enumerate()
+                .filter_map(|(i, w)| {
+                    self.ranks
+                        .get(&(w[0].clone(), w[1].clone()))
+                        .map(|r| (*r, i))
+                })
+                .min();
+            let Some((_, i)) = best else { break };
+            let merged = format!("{}{}", parts[i], parts[i + 1]);
+            parts.splice(i..i + 2, [merged]);
+        }
+        parts
+    }
+
+    /// Token ids `<|startoftext|> ... <|endoftext|>` (at most `max_len`; unknown pieces dropped).
+    pub fn encode(&self, text: &str, max_len: usize) -> Vec<u32> {
+        let mut ids = vec![self.sot];
+        for w in clip_words(text) {
+            ids.extend(
+                self.bpe(&w)
+                    .iter()
+                    .filter_map(|p| self.vocab.get(p).copied()),
+            );
+        }
+        ids.truncate(max_len - 1);
+        ids.push(self.eot);
+        ids
+    }
+}
+
+struct ClipLayer {
+    ln1: LayerNorm,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+/// CLIP's text tower (Hugging Face `CLIPModel` names: `text_model.*`, `text_projection`):
+/// pre-LN causal transformer with quick-GELU, the final LayerNorm at the end-of-text token, the
+/// projection, L2 normalisation. Loads a folder with `model.safetensors`, `config.json`
+/// (`text_config`) and the tokenizer files.
+pub struct ClipText {
+    tok: ClipTokenizer,
+    token: Tensor,
+    pos: Tensor,
+    layers: Vec<ClipLayer>,
+    final_ln: LayerNorm,
+    proj: Linear,
+    heads: usize,
+    width: usize,
+    dim: usize,
+}
+
+impl std::fmt::Debug for ClipText {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "ClipText({} layers, {} wide, {}-d)",
+            self.layers.len(),
+            self.width,
+            self.dim
+        )
+    }
+}
+
+impl ClipText {
+    /// Loads the text tower from `dir` (the vision tower's keys are ignored).
+    pub fn load(dir: &Path) -> Result<Self> {
+        let cp = dir.join("config.json");
+        let cfg: serde_json::Value = std::fs::read_to_string(&cp)
+            .map_err(|e| e.to_string())
+            .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
+            .map_err(|msg| ModelError::Checkpoint {
+                path: cp.display().to_string(),
+                msg,
+            })?;
+        let tc = cfg.get("text_config").unwrap_or(&cfg);
+        let g = |k: &str, d: usize| tc[k].as_u64().map_or(d, |v| v as usize);
+        let (width, heads, n, inter, vocab, max_pos) = (
+            g("hidden_size", 512),
+            g("num_attention_heads", 8),
+            g("num_hidden_layers", 12),
+            g("intermediate_size", 2048),
+            g("vocab_size", 49408),
+            g("max_position_embeddings", 77),
+        );
+        let dim = cfg["projection_dim"].as_u64().map_or(512, |v| v as usize);
+        let eps = tc["layer_norm_eps"].as_f64().unwrap_or(1e-5);
+        let ck =
+            Checkpoint::from_safetensors(&dir.join("model.safetensors"), DType::F32, &Device::Cpu)?;
+        let vb = Vb::new(&ck);
+        let t = vb.pp("text_model");
+        let mut layers = Vec::with_capacity(n);
+        for i in 0..n {
+            let l = t.pp("encoder").pp("layers").pp(i);
+            let a = l.pp("self_attn");
+            layers.push(ClipLayer {
+                ln1: layer_norm(&l.pp("layer_norm1"), width, eps)?,
+                q: linear(&a.pp("q_proj"), width, width)?,
+                k: linear(&a.pp("k_proj"), width, width)?,
+                v: linear(&a.pp("v_proj"), width, width)?,
+                o: linear(&a.pp("out_proj"), width, width)?,
+                ln2: layer_norm(&l.pp("layer_norm2"), width, eps)?,
+                fc1: linear(&l.pp("mlp").pp("fc1"), width, inter)?,
+                fc2: linear(&l.pp("mlp").pp("fc2"), inter, width)?,
+            });
+        }
+        let m = ClipText {
+            tok: ClipTokenizer::load(dir)?,
+            token: t
+                .pp("embeddings")
+                .pp("token_embedding")
+                .get("weight", &[vocab, width])?,
+            pos: t
+                .pp("embeddings")
+                .pp("position_embedding")
+                .get("weight", &[max_pos, width])?,
+            layers,
+            final_ln: layer_norm(&t.pp("final_layer_norm"), width, eps)?,
+            proj: Linear::new(vb.pp("text_projection").get("weight", &[dim, width])?, None)?,
+            heads,
+            width,
+            dim,
+        };
+        ck.finish(&[
+            "vision_model.",
+            "visual_projection.",
+            "logit_scale",
+            "text_model.embeddings.position_ids",
+        ])?;
+        Ok(m)
+    }
+}
+
+impl TextEncoder for ClipText {
+    fn dim(&self) -> usize {
+        self.dim
+    }
+
+    fn encode(&self, text: &str) -> Result<Vec<f32>> {
+        let ids = self.tok.encode(text, self.pos.dim(0)?);
+        let n = ids.len();
+        let eot = ids.iter().position(|&i| i == self.tok.eot).unwrap_or(n - 1);
+        let idx = Tensor::from_vec(ids, n, &Device::Cpu)?;
+        let mut x =
+            (self.token.index_select(&idx, 0)? + self.pos.narrow(0, 0, n)?)?.unsqueeze(0)?;
+        let mask = crate::ops::block_causal_mask(n, 1, DType::F32, &Device::Cpu)?;
+        let hd = self.width / self.heads;
+        let split = |t: Tensor| -> Result<Tensor> {
+            Ok(t.reshape((1, n, self.heads, hd))?.transpose(1, 2)?)
+        };
+        for l in &self.layers {
+            let h = l.ln1.forward(&x)?;
+            let a = sdpa(
+                &split(l.q.forward(&h)?)?,
+                &split(l.k.forward(&h)?)?,
+                &split(l.v.forward(&h)?)?,
+                Some(&mask),
+            )?;
+            x = (x + l
+                .o
+                .forward(&a.transpose(1, 2)?.reshape((1, n, self.width))?)?)?;
+            let h = l.fc1.forward(&l.ln2.forward(&x)?)?;
+            let h = (&h * crate::disentangler::candle_nn_sigmoid(&(&h * 1.702)?)?)?; // quick GELU
+            x = (x + l.fc2.forward(&h)?)?;
+        }
+        let pooled = self.final_ln.forward(&x.narrow(1, eot, 1)?.squeeze(1)?)?;
+        let e: Vec<f32> = self.proj.forward(&pooled)?.squeeze(0)?.to_vec1()?;
+        let norm = e.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        Ok(e.iter().map(|v| v / norm).collect())
+    }
+}
