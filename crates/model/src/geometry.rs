@@ -105,12 +105,21 @@ impl GeometryNet {
     pub fn forward_batch(&self, images: &Tensor) -> Result<GeometryOutput> {
         let (h, w) = self.check_images(images)?;
         let tokens = self.aggregator.forward_batch(images)?;
+        self.heads(tokens, h, w, |ch, t| ch.forward_batch(t))
+    }
+
+    /// The camera head (run by `camera` on the last layer's pose tokens) and the depth head.
+    fn heads(
+        &self,
+        tokens: Vec<Tensor>,
+        h: usize,
+        w: usize,
+        camera: impl FnOnce(&CameraHead, &Tensor) -> Result<Vec<Tensor>>,
+    ) -> Result<GeometryOutput> {
         let last = tokens
             .last()
             .ok_or_else(|| ModelError::Invalid("the aggregator has no layer".into()))?;
-        let pose_iterations = self
-            .camera_head
-            .forward_batch(&self.camera_head.pose_tokens(last)?)?;
+        let pose_iterations = camera(&self.camera_head, &self.camera_head.pose_tokens(last)?)?;
         let (depth, depth_conf) =
             self.depth_head
                 .forward(&tokens, self.config.patch_start(), h, w)?;
@@ -134,20 +143,7 @@ impl GeometryNet {
     pub fn stream_step(&self, image: &Tensor, st: &mut GeometryStream) -> Result<GeometryOutput> {
         let (h, w) = self.check_images(&image.unsqueeze(0)?)?;
         let tokens = self.aggregator.stream_step(image, &mut st.aggregator)?;
-        let last = tokens
-            .last()
-            .ok_or_else(|| ModelError::Invalid("the aggregator has no layer".into()))?;
-        let pose_iterations = self
-            .camera_head
-            .stream_step(&self.camera_head.pose_tokens(last)?, &mut st.camera)?;
-        let (depth, depth_conf) =
-            self.depth_head
-                .forward(&tokens, self.config.patch_start(), h, w)?;
-        Ok(GeometryOutput {
-            tokens,
-            pose_iterations,
-            depth,
-            depth_conf,
-        })
+        let cam = &mut st.camera;
+        self.heads(tokens, h, w, |ch, t| ch.stream_step(t, cam))
     }
 }

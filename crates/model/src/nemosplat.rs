@@ -34,9 +34,10 @@ impl NemoSplatConfig {
     pub fn preset(name: &str) -> Option<Self> {
         let geometry = GeometryConfig::preset(name)?;
         let d = geometry.dpt.clone();
-        let (gs, dis, media) = match name {
-            "full" => (
-                GaussianHeadConfig::anysplat(),
+        // Heads scale with the geometry's DPT head: the disentangler at half its width, the
+        // media head (smooth maps) at a quarter; `full` gets fixed widths and AnySplat's head.
+        let (dis, media) = if name == "full" {
+            (
                 DisentanglerConfig {
                     features: 128,
                     out_channels: [128, 256, 512, 512],
@@ -50,54 +51,43 @@ impl NemoSplatConfig {
                     layer_idx: d.layer_idx,
                     head_features: 32,
                 },
-            ),
+            )
+        } else {
+            (
+                DisentanglerConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 2).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 16,
+                    embed_dim: 384,
+                },
+                MediaHeadConfig {
+                    features: d.features / 2,
+                    out_channels: d.out_channels.map(|c| (c / 4).max(4)),
+                    layer_idx: d.layer_idx,
+                    head_features: 8,
+                },
+            )
+        };
+        let gs = match name {
+            "full" => GaussianHeadConfig::anysplat(),
             // The AnySplat fixture's tiny head, so its weights load into `tiny`.
-            "tiny" => (
-                GaussianHeadConfig {
-                    features: 32,
-                    out_channels: [8, 16, 32, 32],
-                    layer_idx: d.layer_idx,
-                    head_features_1: 16,
-                    head_features_2: 16,
-                    sh_degree: 4,
-                },
-                DisentanglerConfig {
-                    features: d.features / 2,
-                    out_channels: d.out_channels.map(|c| (c / 2).max(4)),
-                    layer_idx: d.layer_idx,
-                    head_features: 16,
-                    embed_dim: 384,
-                },
-                MediaHeadConfig {
-                    features: d.features / 2,
-                    out_channels: d.out_channels.map(|c| (c / 4).max(4)),
-                    layer_idx: d.layer_idx,
-                    head_features: 8,
-                },
-            ),
-            _ => (
-                GaussianHeadConfig {
-                    features: d.features,
-                    out_channels: d.out_channels,
-                    layer_idx: d.layer_idx,
-                    head_features_1: d.features / 2,
-                    head_features_2: d.features / 2,
-                    sh_degree: 4,
-                },
-                DisentanglerConfig {
-                    features: d.features / 2,
-                    out_channels: d.out_channels.map(|c| (c / 2).max(4)),
-                    layer_idx: d.layer_idx,
-                    head_features: 16,
-                    embed_dim: 384,
-                },
-                MediaHeadConfig {
-                    features: d.features / 2,
-                    out_channels: d.out_channels.map(|c| (c / 4).max(4)),
-                    layer_idx: d.layer_idx,
-                    head_features: 8,
-                },
-            ),
+            "tiny" => GaussianHeadConfig {
+                features: 32,
+                out_channels: [8, 16, 32, 32],
+                layer_idx: d.layer_idx,
+                head_features_1: 16,
+                head_features_2: 16,
+                sh_degree: 4,
+            },
+            _ => GaussianHeadConfig {
+                features: d.features,
+                out_channels: d.out_channels,
+                layer_idx: d.layer_idx,
+                head_features_1: d.features / 2,
+                head_features_2: d.features / 2,
+                sh_degree: 4,
+            },
         };
         Some(NemoSplatConfig {
             name: name.into(),

@@ -62,6 +62,38 @@ fn check(what: &str, a: &[f32], b: &[f32], atol: f32, rtol: f32) {
     eprintln!("{what}: max |diff| {worst:.3e}");
 }
 
+/// Voxel indices exactly, fused means and features to the README's tolerances; `inter` is the
+/// prefix of the index tensors (`inter.voxel.` or `inter.`).
+fn check_voxels(st: &St, vx: &nemosplat_scene::voxel::Voxelized, inter: &str) {
+    let ints = |v: &[u32]| v.iter().map(|&x| x as i32).collect::<Vec<_>>();
+    let unique: Vec<i32> = vx.unique.iter().flatten().copied().collect();
+    assert_eq!(
+        unique,
+        st.i(&format!("{inter}unique_voxels")),
+        "unique voxels, in order"
+    );
+    assert_eq!(
+        ints(&vx.inverse),
+        st.i(&format!("{inter}inverse_indices")),
+        "inverse"
+    );
+    assert_eq!(ints(&vx.counts), st.i(&format!("{inter}counts")), "counts");
+    check(
+        "voxel means",
+        &vx.means,
+        &st.f("output.voxel.means"),
+        2e-6,
+        0.0,
+    );
+    check(
+        "voxel feats",
+        &vx.feats,
+        &st.f("output.voxel.feats"),
+        5e-6,
+        0.0,
+    );
+}
+
 fn check_gaussians(st: &St, g: &GaussianSet) {
     check(
         "opacities",
@@ -157,36 +189,7 @@ fn tiny_gs_unprojection_fusion_and_activation() {
     }
     let vs = j["config"]["voxel_size_fixture"].as_f64().unwrap() as f32;
     let vx = voxelize(&stored_means, &feats, &conf, vs).unwrap();
-    let unique: Vec<i32> = vx.unique.iter().flatten().copied().collect();
-    assert_eq!(
-        unique,
-        st.i("inter.voxel.unique_voxels"),
-        "unique voxels, in order"
-    );
-    assert_eq!(
-        vx.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
-        st.i("inter.voxel.inverse_indices"),
-        "inverse"
-    );
-    assert_eq!(
-        vx.counts.iter().map(|&x| x as i32).collect::<Vec<_>>(),
-        st.i("inter.voxel.counts"),
-        "counts"
-    );
-    check(
-        "voxel means",
-        &vx.means,
-        &st.f("output.voxel.means"),
-        2e-6,
-        0.0,
-    );
-    check(
-        "voxel feats",
-        &vx.feats,
-        &st.f("output.voxel.feats"),
-        5e-6,
-        0.0,
-    );
+    check_voxels(&st, &vx, "inter.voxel.");
     let repo = j["config"]["voxel_size_repo"].as_f64().unwrap() as f32;
     let vr = voxelize(&stored_means, &feats, &conf, repo).unwrap();
     assert_eq!(
@@ -221,35 +224,7 @@ fn voxel_synthetic_ties_negative_indices_and_extreme_confidences() {
         "round half to even, -0 to 0"
     );
     let vx = voxelize(&pts, &st.f("input.feats"), &st.f("input.conf"), vs).unwrap();
-    assert_eq!(
-        vx.unique.iter().flatten().copied().collect::<Vec<_>>(),
-        st.i("inter.unique_voxels"),
-        "lexicographic order"
-    );
-    assert_eq!(
-        vx.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
-        st.i("inter.inverse_indices"),
-        "inverse"
-    );
-    assert_eq!(
-        vx.counts.iter().map(|&x| x as i32).collect::<Vec<_>>(),
-        st.i("inter.counts"),
-        "counts"
-    );
-    check(
-        "voxel means",
-        &vx.means,
-        &st.f("output.voxel.means"),
-        2e-6,
-        0.0,
-    );
-    check(
-        "voxel feats",
-        &vx.feats,
-        &st.f("output.voxel.feats"),
-        5e-6,
-        0.0,
-    );
+    check_voxels(&st, &vx, "inter.");
     let g = GaussianSet::activate(&vx.means, &vx.feats, 4, 0.0).unwrap();
     check_gaussians(&st, &g);
 }
