@@ -90,12 +90,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
     };
     let t0 = std::time::Instant::now();
     let rec = oracle::reconstruct(&gt, &cfg)?;
-    let bar = crate::progress::bar("write");
-    let summary = outputs::write(&rec, &a.out, overwrite, |d, t| {
-        bar.set_length(t as u64);
-        bar.set_position(d as u64);
-    })?;
-    bar.finish_and_clear();
+    let summary = write_with_progress(&rec, &a.out, overwrite)?;
     let pred = Sequence::open(&a.out)?;
     let scores = oracle::score(&pred, &gt)?;
     let total = t0.elapsed().as_secs_f64();
@@ -213,12 +208,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         .iter()
         .find(|(k, _)| k == "network")
         .map_or(0.0, |t| t.1);
-    let bar = crate::progress::bar("write");
-    let summary = outputs::write(&rec, &a.out, overwrite, |d, t| {
-        bar.set_length(t as u64);
-        bar.set_position(d as u64);
-    })?;
-    bar.finish_and_clear();
+    let summary = write_with_progress(&rec, &a.out, overwrite)?;
     let total = t0.elapsed().as_secs_f64();
     println!(
         "{}: {} frames, {} static Gaussians; network {:.3} s/frame, total {:.2} s ({:.3} s/frame), peak heap {:.0} MiB",
@@ -231,4 +221,19 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
+}
+
+/// Writes the reconstruction with a progress bar.
+fn write_with_progress(
+    rec: &outputs::Reconstruction,
+    out: &std::path::Path,
+    overwrite: Overwrite,
+) -> Result<outputs::Summary> {
+    let bar = crate::progress::bar("write");
+    let summary = outputs::write(rec, out, overwrite, |d, t| {
+        bar.set_length(t as u64);
+        bar.set_position(d as u64);
+    })?;
+    bar.finish_and_clear();
+    Ok(summary)
 }

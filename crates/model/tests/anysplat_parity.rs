@@ -125,23 +125,12 @@ fn gaussian_head_matches_every_case() {
 
 #[test]
 fn anysplat_head_parameters_equal_the_checkpoint_manifest() {
-    let text = std::fs::read_to_string(anysplat_dir().join("keys_full.txt")).unwrap();
-    let mut needed = BTreeMap::new();
-    for line in text
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-    {
-        let f: Vec<&str> = line.split('\t').collect();
-        if f[3] == "needed(gs_head)" {
-            let shape: Vec<usize> = f[1]
-                .trim_matches(|c| c == '(' || c == ')')
-                .split(',')
-                .filter(|s| !s.trim().is_empty())
-                .map(|s| s.trim().parse().unwrap())
-                .collect();
-            needed.insert(f[0].to_string(), shape);
-        }
-    }
+    let needed: BTreeMap<String, Vec<usize>> =
+        common::read_manifest(&anysplat_dir().join("keys_full.txt"))
+            .into_iter()
+            .filter(|(_, _, status)| status == "needed(gs_head)")
+            .map(|(k, s, _)| (k, s))
+            .collect();
     assert_eq!(needed.len(), 64, "64 head keys");
     let rec = ShapeRecorder::default();
     GaussianHead::load(

@@ -15,27 +15,15 @@ use std::collections::{BTreeMap, HashMap};
 #[test]
 fn full_config_parameters_equal_the_checkpoint_manifest() {
     let path = fixture_dir().join("keys_full.txt");
-    let text = std::fs::read_to_string(&path).unwrap();
     let mut needed = BTreeMap::new();
     let mut skipped = 0;
-    for line in text
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-    {
-        let f: Vec<&str> = line.split('\t').collect();
-        assert_eq!(f.len(), 4, "manifest line {line:?}");
-        let shape: Vec<usize> = f[1]
-            .trim_matches(|c| c == '(' || c == ')')
-            .split(',')
-            .filter(|s| !s.trim().is_empty())
-            .map(|s| s.trim().parse().unwrap())
-            .collect();
-        if f[3] == "needed" {
-            needed.insert(f[0].to_string(), shape);
+    for (key, shape, status) in common::read_manifest(&path) {
+        if status == "needed" {
+            needed.insert(key, shape);
         } else {
             assert!(
-                f[0].starts_with("point_head.") || f[0].starts_with("track_head."),
-                "{line}"
+                key.starts_with("point_head.") || key.starts_with("track_head."),
+                "{key} {status}"
             );
             skipped += 1;
         }

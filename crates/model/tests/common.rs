@@ -124,3 +124,22 @@ pub fn check(what: &str, a: &Tensor, b: &Tensor, atol: f64, rtol: f64) -> f64 {
     eprintln!("{what}: max |diff| {worst:.3e}");
     worst
 }
+
+/// A `keys_full.txt` manifest: `(key, shape, status)` per line (`key<TAB>(d, ...)<TAB>numel<TAB>status`).
+pub fn read_manifest(path: &Path) -> Vec<(String, Vec<usize>, String)> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .map(|line| {
+            let f: Vec<&str> = line.split('\t').collect();
+            assert_eq!(f.len(), 4, "manifest line {line:?}");
+            let shape = f[1]
+                .trim_matches(|c| c == '(' || c == ')')
+                .split(',')
+                .filter(|s| !s.trim().is_empty())
+                .map(|s| s.trim().parse().unwrap())
+                .collect();
+            (f[0].to_string(), shape, f[3].to_string())
+        })
+        .collect()
+}
