@@ -74,6 +74,8 @@ impl MaskKind {
 
 /// Folder of the class-index maps (`0` none, `k` the class `classes[k - 1]`).
 pub const CLASS_DIR: &str = "masks/class";
+/// Folder of the soft dynamic masks: the alpha dynamic objects contribute, `round(255 a)`.
+pub const DYNAMIC_ALPHA_DIR: &str = "masks/dynamic_alpha";
 /// Folder of the depth maps (`NAME.png` 16-bit and `NAME.safetensors` float32).
 pub const DEPTH_DIR: &str = "depth";
 /// Folder of optional per-pixel media (`NAME.safetensors`: `beta_d`, `beta_b` `[H, W, 3]`,
@@ -380,6 +382,20 @@ impl Sequence {
         Ok(Some(m.data.iter().map(|&v| v >= 128).collect()))
     }
 
+    /// The alpha dynamic objects contribute at each pixel of frame `i` (`[H, W]` in [0, 1], 8-bit
+    /// steps); `None` when absent. Finer than the binary mask: translucent or tiny animals that
+    /// never reach one half still show here.
+    pub fn dynamic_alpha(&self, i: usize) -> Result<Option<Vec<f32>>> {
+        self.check_index(i)?;
+        if !self.root.join(DYNAMIC_ALPHA_DIR).is_dir() {
+            return Ok(None);
+        }
+        let p = self.file(DYNAMIC_ALPHA_DIR, i, "png");
+        let m = io::read_gray_png(&p)?;
+        self.check_size(&p, m.width, m.height)?;
+        Ok(Some(m.data.iter().map(|&v| v as f32 / 255.0).collect()))
+    }
+
     /// Class-index map of frame `i` (`[H, W]`); `None` when absent.
     pub fn class_map(&self, i: usize) -> Result<Option<Vec<u8>>> {
         self.check_index(i)?;
@@ -640,6 +656,13 @@ impl SequenceWriter {
     pub fn write_class_map(&self, name: &str, classes: &[u8]) -> Result<()> {
         let (w, h) = self.size();
         io::write_gray_png(&self.path(CLASS_DIR, name, "png"), classes, w, h)
+    }
+
+    /// Writes the soft dynamic mask `[H, W]` in [0, 1].
+    pub fn write_dynamic_alpha(&self, name: &str, alpha: &[f32]) -> Result<()> {
+        let (w, h) = self.size();
+        let v: Vec<u8> = alpha.iter().map(|&a| io::quantize_u8(a)).collect();
+        io::write_gray_png(&self.path(DYNAMIC_ALPHA_DIR, name, "png"), &v, w, h)
     }
 
     /// Writes a per-pixel medium.

@@ -168,7 +168,19 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         let means = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
         // The rim around moving objects blends them with the background: it goes with the
         // frame's dynamic set, never into the static scene (where it would ghost).
-        let guard = dilate(&dyn_mask, w, h, cfg.guard_px);
+        // Any visible trace of a moving object (the soft mask when the ground truth has one:
+        // tiny or translucent animals never reach one half) keeps the pixel out of the static
+        // scene, with a guard ring around it.
+        let soft = gt.dynamic_alpha(i)?;
+        let touched: Vec<bool> = match &soft {
+            Some(a) => a
+                .iter()
+                .zip(&dyn_mask)
+                .map(|(&x, &m)| m || x > 0.01)
+                .collect(),
+            None => dyn_mask.clone(),
+        };
+        let guard = dilate(&touched, w, h, cfg.guard_px);
         // Silhouette pixels are view-specific blends as well: they stay with their frame.
         let local: Vec<bool> = guard.iter().zip(&edges).map(|(&g, &e)| g || e).collect();
         let prob: Vec<f32> = local.iter().map(|&m| if m { 1.0 } else { 0.0 }).collect();

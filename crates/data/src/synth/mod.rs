@@ -630,6 +630,7 @@ fn write_truth(w: &SequenceWriter, name: &str, t: &FrameTruth) -> Result<()> {
     w.write_depth(name, &t.depth, Some(&t.water_mask))?;
     w.write_mask(MaskKind::Dynamic, name, &t.dynamic_mask)?;
     w.write_mask(MaskKind::Water, name, &t.water_mask)?;
+    w.write_dynamic_alpha(name, &t.dynamic_alpha)?;
     w.write_class_map(name, &t.class_map)
 }
 
