@@ -217,7 +217,8 @@ fn scatter(rng: &mut ChaCha8Rng, r: f64) -> (f64, f64) {
     (rng.gen_range(-r..r), rng.gen_range(-r..r))
 }
 
-/// Covers the terrain with jittered surface discs; `colour(x, y, u)` with `u` uniform in [-1, 1].
+/// Covers the terrain with jittered surface discs; `colour(x, y, u)` with `u` a fine texture
+/// noise in [-1, 1].
 fn seabed(
     b: &mut Builder,
     t: &Terrain,
@@ -234,7 +235,10 @@ fn seabed(
             let f = frame_from_z(nrm, [1.0, 0.0, 0.0]);
             let f = rotate_frame(&f, nrm, rng.gen_range(0.0..std::f64::consts::PI));
             let s = spacing * rng.gen_range(0.6..0.85);
-            let c = colour(x, y, rng.gen_range(-1.0..1.0));
+            // Fine texture from smooth noise (period ~1.5 disc spacings), not per-disc random
+            // colours: overlapping discs then agree, so the surface looks the same from every
+            // view whatever order the discs composite in.
+            let c = colour(x, y, value2(t.seed ^ 0x7e47, x / (1.5 * spacing), y / (1.5 * spacing)));
             b.push(
                 [x, y, t.height(x, y)],
                 [s, s * rng.gen_range(0.7..1.0), spacing * 0.12],
