@@ -32,6 +32,8 @@ pub struct OracleConfig {
     /// surfaces (silhouettes): their Gaussian moves to the nearest surface around them (3x3
     /// minimum) — a thin rim on the foreground object — instead of floating between the two.
     pub edge_rel_depth: f32,
+    /// Confidence (log-weight) taken off silhouette pixels in the static fusion.
+    pub edge_conf_penalty: f32,
     /// Pixels within this many pixels of a dynamic one go to the frame's dynamic set, not the
     /// static scene (they mix the moving object into the background).
     pub guard_px: usize,
@@ -47,6 +49,7 @@ impl Default for OracleConfig {
             tau: DEFAULT_TAU,
             edge_rel_depth: 0.03,
             guard_px: 2,
+            edge_conf_penalty: 5.0,
         }
     }
 }
@@ -82,6 +85,32 @@ pub fn depth_edges(depth: &[f32], w: usize, h: usize, rel: f32) -> Vec<bool> {
         }
     }
     e
+}
+
+/// Edge pixels whose depth is within `rel` of the nearest or the farthest surface of their 3x3
+/// neighbourhood (open water left out): samples of one surface rather than blends.
+pub fn pure_edges(depth: &[f32], water: &[bool], edges: &[bool], w: usize, h: usize, rel: f32) -> Vec<bool> {
+    let mut out = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let p = y * w + x;
+            if !edges[p] || water[p] {
+                continue;
+            }
+            let d = depth[p];
+            let (mut mn, mut mx) = (d, d);
+            for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                    if !water[yy * w + xx] {
+                        mn = mn.min(depth[yy * w + xx]);
+                        mx = mx.max(depth[yy * w + xx]);
+                    }
+                }
+            }
+            out[p] = (d - mn) <= rel * d * 0.5 || (mx - d) <= rel * d * 0.5;
+        }
+    }
+    out
 }
 
 /// Depth with edge pixels moved to the nearest surface of their 3x3 neighbourhood (open water
@@ -164,7 +193,12 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         // Restoration above used the true depth; the Gaussians of silhouette pixels move to
         // the foreground surface.
         let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
-        let depth = snap_edges(&depth, &water, &edges, w, h);
+        // Edge pixels whose depth is that of one side (not a blend between the two) are pure
+        // samples of a surface: they may join the static scene at their own depth.
+        let pure = pure_edges(&depth, &water, &edges, w, h, cfg.edge_rel_depth);
+        let means_true = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
+        let depth_true = depth;
+        let depth = snap_edges(&depth_true, &water, &edges, w, h);
         let means = unproject(&depth, w, h, kf, &pose3, PixelCentre::Centre)?;
         // The rim around moving objects blends them with the background: it goes with the
         // frame's dynamic set, never into the static scene (where it would ghost).
@@ -199,6 +233,13 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
             feats.extend_from_slice(&raw_of(p));
             // Closer observations are sharper: they dominate a voxel's average.
             conf.push(-depth[p]);
+        }
+        // Pure silhouette pixels also join the static scene (else no view ever fills the rim a
+        // silhouette leaves), at a low confidence so that clean observations win a voxel.
+        for p in (0..w * h).filter(|&p| pure[p] && !guard[p] && !water[p]) {
+            pts.extend_from_slice(&means_true[3 * p..3 * p + 3]);
+            feats.extend_from_slice(&raw_of(p));
+            conf.push(-depth_true[p] - cfg.edge_conf_penalty);
         }
         let dp = select(&r, PixelRole::Dynamic);
         let mut dm = Vec::with_capacity(3 * dp.len());
