@@ -89,7 +89,14 @@ pub fn depth_edges(depth: &[f32], w: usize, h: usize, rel: f32) -> Vec<bool> {
 
 /// Edge pixels whose depth is within `rel` of the nearest or the farthest surface of their 3x3
 /// neighbourhood (open water left out): samples of one surface rather than blends.
-pub fn pure_edges(depth: &[f32], water: &[bool], edges: &[bool], w: usize, h: usize, rel: f32) -> Vec<bool> {
+pub fn pure_edges(
+    depth: &[f32],
+    water: &[bool],
+    edges: &[bool],
+    w: usize,
+    h: usize,
+    rel: f32,
+) -> Vec<bool> {
     let mut out = vec![false; w * h];
     for y in 0..h {
         for x in 0..w {

@@ -238,7 +238,11 @@ fn seabed(
             // Fine texture from smooth noise (period ~1.5 disc spacings), not per-disc random
             // colours: overlapping discs then agree, so the surface looks the same from every
             // view whatever order the discs composite in.
-            let c = colour(x, y, value2(t.seed ^ 0x7e47, x / (1.5 * spacing), y / (1.5 * spacing)));
+            let c = colour(
+                x,
+                y,
+                value2(t.seed ^ 0x7e47, x / (1.5 * spacing), y / (1.5 * spacing)),
+            );
             b.push(
                 [x, y, t.height(x, y)],
                 [s, s * rng.gen_range(0.7..1.0), spacing * 0.12],
