@@ -3,7 +3,9 @@
 # Today the main job is the renderer and the synthetic data: it writes the built-in benchmark scene
 # (100k random Gaussians, SH degree 3) and renders it to out/render.png, out/depth.png and
 # out/render.safetensors, then synthesises one underwater sequence with full ground truth
-# (out/synth/boulder, docs/DATASET.md) and scores it against itself with `nemosplat eval`.
+# (out/synth/boulder, docs/DATASET.md), scores it against itself with `nemosplat eval`, and
+# reconstructs it in oracle mode (ground-truth poses, depth, masks and medium; no trained
+# network ships yet) into out/recon/boulder-oracle, scored against the ground truth.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -30,6 +32,10 @@ echo "== main job: render the embedded default scene"
 echo "== main job: synthesise a BoulderShore sequence (48 frames, 320x240) and evaluate it"
 "$bin" synth --preset boulder --frames 48 --size 320x240 --seed 7 --out out/synth/boulder --force
 "$bin" eval --pred out/synth/boulder --gt out/synth/boulder --out out/synth/eval
+echo "== main job: reconstruct it in oracle mode (no trained weights ship yet) and score it"
+"$bin" reconstruct out/synth/boulder --oracle out/synth/boulder --out out/recon/boulder-oracle --force
+"$bin" eval --pred out/recon/boulder-oracle --gt out/synth/boulder --out out/recon/eval --layer static
 echo "== done: open out/render.png (depth in out/depth.png, millimetres as 16-bit),"
-echo "   out/synth/boulder/images (what the camera records), clean/ (water-free), masks/, and"
-echo "   out/synth/eval/table.md + trajectory_boulder.png"
+echo "   out/synth/boulder/images (what the camera records), clean/ (water-free), masks/,"
+echo "   out/synth/eval/table.md + trajectory_boulder.png, and the reconstruction"
+echo "   out/recon/boulder-oracle/report.md (scene/*.ply open in any 3DGS viewer)"
