@@ -5,7 +5,7 @@
 //! (log-sum-exp confidences carry over, so memory follows the scene, not the video length).
 //! Outputs are resampled to the original frame size.
 
-use crate::outputs::{FramePrediction, Reconstruction};
+use crate::outputs::{FrameMaps, FramePrediction, MapsStore, Reconstruction, SpillDir};
 use crate::{PipelineError, Result};
 use candle_core::{Device, Tensor};
 use nemosplat_data::format::Intrinsics;
@@ -108,6 +108,16 @@ pub fn reconstruct(
     let sh = net.config.gaussian_head.sh_degree;
     let ch = net.config.gaussian_head.output_dim();
     let mut st = net.stream(cfg.cache);
+    let spill = {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let d =
+            std::env::temp_dir().join(format!("nemosplat-spill-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&d)
+            .map_err(|e| PipelineError::Invalid(format!("{}: {e}", d.display())))?;
+        std::sync::Arc::new(SpillDir(d))
+    };
     let mut pool = StaticPool {
         pts: Vec::new(),
         feats: Vec::new(),
@@ -201,17 +211,25 @@ pub fn reconstruct(
                 far: 1e10,
             }
             .to_camera();
-            scene_frames.push(SceneFrame { camera, stamp: f.stamp, medium: Some(medium.clone()) });
-            frames.push(FramePrediction {
-                name: f.name.clone(),
-                stamp: f.stamp,
-                cam_from_world: m4,
-                intrinsics: intr,
+            // The maps wait on disk for the rendering at the end: memory does not grow with
+            // the video.
+            let b_inf = medium.b_inf;
+            let maps = FrameMaps {
                 depth,
                 confidence: Some(conf),
                 dynamic_prob: dyn_prob,
                 water: water_o,
                 medium,
+            };
+            let store = MapsStore::spill(&maps, &spill.0.join(format!("{:06}.safetensors", frames.len())))?;
+            scene_frames.push(SceneFrame { camera, stamp: f.stamp, medium: None });
+            frames.push(FramePrediction {
+                name: f.name.clone(),
+                stamp: f.stamp,
+                cam_from_world: m4,
+                intrinsics: intr,
+                b_inf,
+                maps: store,
             });
             t_scene += t1.elapsed().as_secs_f64();
             progress(frames.len());
@@ -273,5 +291,6 @@ pub fn reconstruct(
             ("network".into(), t_net),
             ("scene (unproject, partition, fusion)".into(), t_scene),
         ],
+        spill: Some(spill),
     })
 }

@@ -285,7 +285,7 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
 /// The whole oracle reconstruction of `gt`: the scene, the per-frame "predictions" (the ground
 /// truth itself) and the held-out poses as novel views.
 pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::Reconstruction> {
-    use crate::outputs::{FramePrediction, NovelView, Reconstruction};
+    use crate::outputs::{FrameMaps, FramePrediction, MapsStore, NovelView, Reconstruction};
     let t0 = std::time::Instant::now();
     let (scene, _restored) = build(gt, cfg)?;
     let build_s = t0.elapsed().as_secs_f64();
@@ -304,21 +304,25 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
         let dyn_mask = gt
             .mask(MaskKind::Dynamic, i)?
             .ok_or_else(|| missing("masks/dynamic"))?;
+        let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
         frames.push(FramePrediction {
             name: gt.meta.frames[i].name.clone(),
             stamp: gt.meta.frames[i].stamp,
             cam_from_world: poses[i],
             intrinsics: gt.intrinsics(i),
-            depth: gt.depth(i)?.ok_or_else(|| missing("depth"))?,
-            confidence: None,
-            dynamic_prob: dyn_mask
-                .iter()
-                .map(|&m| if m { 1.0 } else { 0.0 })
-                .collect(),
-            water: gt
-                .mask(MaskKind::Water, i)?
-                .ok_or_else(|| missing("masks/water"))?,
-            medium: gt.medium(i)?.ok_or_else(|| missing("the medium"))?,
+            b_inf: medium.b_inf,
+            maps: MapsStore::Memory(Box::new(FrameMaps {
+                depth: gt.depth(i)?.ok_or_else(|| missing("depth"))?,
+                confidence: None,
+                dynamic_prob: dyn_mask
+                    .iter()
+                    .map(|&m| if m { 1.0 } else { 0.0 })
+                    .collect(),
+                water: gt
+                    .mask(MaskKind::Water, i)?
+                    .ok_or_else(|| missing("masks/water"))?,
+                medium,
+            })),
         });
     }
     let mut novel_views = Vec::new();
@@ -348,6 +352,7 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
             "version": env!("CARGO_PKG_VERSION"),
         }),
         timings: vec![("scene (unproject, partition, fusion)".into(), build_s)],
+        spill: None,
     })
 }
 

@@ -19,13 +19,9 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// What was predicted for one frame.
+/// The per-pixel maps predicted for one frame, at the output size.
 #[derive(Clone, Debug)]
-pub struct FramePrediction {
-    pub name: String,
-    pub stamp: f64,
-    pub cam_from_world: Mat4,
-    pub intrinsics: Intrinsics,
+pub struct FrameMaps {
     /// `[H, W]`.
     pub depth: Vec<f32>,
     pub confidence: Option<Vec<f32>>,
@@ -34,6 +30,97 @@ pub struct FramePrediction {
     /// `[H, W]` true on open water.
     pub water: Vec<bool>,
     pub medium: Medium,
+}
+
+/// Where a frame's maps are kept until the frames are rendered at the end: in memory (oracle
+/// mode, small inputs), or spilled to a temporary file so that memory does not grow with the
+/// length of the video.
+#[derive(Clone, Debug)]
+pub enum MapsStore {
+    Memory(Box<FrameMaps>),
+    Spilled(PathBuf),
+}
+
+impl MapsStore {
+    /// Writes `maps` to `path` (float32 safetensors) and returns the handle.
+    pub fn spill(maps: &FrameMaps, path: &Path) -> Result<MapsStore> {
+        let (w, h) = (maps.medium.width, maps.medium.height);
+        let water: Vec<f32> = maps
+            .water
+            .iter()
+            .map(|&b| if b { 1.0 } else { 0.0 })
+            .collect();
+        let conf = maps.confidence.clone().unwrap_or_default();
+        let has = [if maps.confidence.is_some() {
+            1.0f32
+        } else {
+            0.0
+        }];
+        write_f32_safetensors(
+            path,
+            &[
+                ("depth", vec![h, w], &maps.depth),
+                ("confidence", vec![conf.len()], &conf),
+                ("has_confidence", vec![1], &has),
+                ("dynamic_prob", vec![h, w], &maps.dynamic_prob),
+                ("water", vec![h, w], &water),
+                ("beta_d", vec![h, w, 3], &maps.medium.beta_d),
+                ("beta_b", vec![h, w, 3], &maps.medium.beta_b),
+                ("b_inf", vec![3], &maps.medium.b_inf),
+            ],
+        )?;
+        Ok(MapsStore::Spilled(path.to_path_buf()))
+    }
+
+    /// The maps of a `w x h` frame.
+    pub fn load(&self, w: usize, h: usize) -> Result<FrameMaps> {
+        match self {
+            MapsStore::Memory(m) => Ok((**m).clone()),
+            MapsStore::Spilled(p) => {
+                let r = |k: &str, s: &[usize]| nemosplat_data::io::read_f32_tensor(p, k, s);
+                let has = r("has_confidence", &[1])?[0] > 0.5;
+                let b = r("b_inf", &[3])?;
+                Ok(FrameMaps {
+                    depth: r("depth", &[h, w])?,
+                    confidence: if has {
+                        Some(r("confidence", &[h * w])?)
+                    } else {
+                        None
+                    },
+                    dynamic_prob: r("dynamic_prob", &[h, w])?,
+                    water: r("water", &[h, w])?.iter().map(|&v| v > 0.5).collect(),
+                    medium: Medium {
+                        width: w,
+                        height: h,
+                        beta_d: r("beta_d", &[h, w, 3])?,
+                        beta_b: r("beta_b", &[h, w, 3])?,
+                        b_inf: [b[0], b[1], b[2]],
+                    },
+                })
+            }
+        }
+    }
+}
+
+/// A temporary folder removed when the last handle is dropped.
+#[derive(Debug)]
+pub struct SpillDir(pub PathBuf);
+
+impl Drop for SpillDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// What was predicted for one frame.
+#[derive(Clone, Debug)]
+pub struct FramePrediction {
+    pub name: String,
+    pub stamp: f64,
+    pub cam_from_world: Mat4,
+    pub intrinsics: Intrinsics,
+    pub b_inf: [f32; 3],
+    pub maps: MapsStore,
 }
 
 /// A novel view to render (e.g. the held-out poses of a synthetic sequence).
@@ -59,6 +146,8 @@ pub struct Reconstruction {
     pub provenance: serde_json::Value,
     /// Seconds spent before writing, by phase.
     pub timings: Vec<(String, f64)>,
+    /// Where spilled frame maps live (removed with the reconstruction).
+    pub spill: Option<std::sync::Arc<SpillDir>>,
 }
 
 /// `summary.json`.
@@ -147,7 +236,13 @@ pub fn write(
     let mut media = Vec::new();
     for (i, f) in rec.frames.iter().enumerate() {
         let name = frame_name(i);
-        let r = rec.scene.render_frame(i, Water::With)?;
+        let m = f.maps.load(w, h)?;
+        let r = rec.scene.render(
+            &rec.scene.frames[i].camera,
+            Content::WithDynamicOf(i),
+            Water::With,
+            Some(&m.medium),
+        )?;
         let observed = r.observed.clone().unwrap_or_default();
         writer.write_rgb(Layer::Images, &name, &observed)?;
         writer.write_rgb(Layer::Clean, &name, &r.clean)?;
@@ -158,17 +253,17 @@ pub fn write(
             None,
         )?;
         writer.write_rgb(Layer::Static, &name, &st.clean)?;
-        writer.write_depth(&name, &f.depth, Some(&f.water))?;
-        if let Some(c) = &f.confidence {
+        writer.write_depth(&name, &m.depth, Some(&m.water))?;
+        if let Some(c) = &m.confidence {
             write_f32_safetensors(
                 &dir.join("confidence").join(format!("{name}.safetensors")),
                 &[("confidence", vec![h, w], c)],
             )?;
         }
-        let dm: Vec<bool> = f.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
+        let dm: Vec<bool> = m.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
         writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
-        writer.write_mask(MaskKind::Water, &name, &f.water)?;
-        writer.write_medium(&name, &f.medium)?;
+        writer.write_mask(MaskKind::Water, &name, &m.water)?;
+        writer.write_medium(&name, &m.medium)?;
         let mean3 = |v: &[f32]| {
             let n = (v.len() / 3).max(1) as f32;
             let mut m = [0f32; 3];
@@ -180,14 +275,14 @@ pub fn write(
             m
         };
         media.push(serde_json::json!({
-            "name": name, "stamp": f.stamp, "b_inf": f.medium.b_inf,
-            "beta_d_mean": mean3(&f.medium.beta_d), "beta_b_mean": mean3(&f.medium.beta_b),
+            "name": name, "stamp": f.stamp, "b_inf": m.medium.b_inf,
+            "beta_d_mean": mean3(&m.medium.beta_d), "beta_b_mean": mean3(&m.medium.beta_b),
         }));
         if i == 0 || i == rec.frames.len() / 2 || i + 1 == rec.frames.len() {
-            let dmax = f
+            let dmax = m
                 .depth
                 .iter()
-                .zip(&f.water)
+                .zip(&m.water)
                 .filter(|(_, &wt)| !wt)
                 .map(|(&d, _)| d)
                 .fold(0.0f32, f32::max);
@@ -195,10 +290,10 @@ pub fn write(
                 observed,
                 r.clean.clone(),
                 st.clean,
-                gray(&f.depth, 0.0, dmax),
-                gray(&f.dynamic_prob, 0.0, 1.0),
+                gray(&m.depth, 0.0, dmax),
+                gray(&m.dynamic_prob, 0.0, 1.0),
                 gray(
-                    &f.water
+                    &m.water
                         .iter()
                         .map(|&x| if x { 1.0 } else { 0.0 })
                         .collect::<Vec<_>>(),
@@ -211,7 +306,7 @@ pub fn write(
             FrameMeta {
                 name,
                 stamp: f.stamp,
-                b_inf: Some(f.medium.b_inf),
+                b_inf: Some(f.b_inf),
                 intrinsics: (f.intrinsics != k0).then_some(f.intrinsics),
             },
             f.cam_from_world,
@@ -223,12 +318,12 @@ pub fn write(
         for (i, v) in rec.novel_views.iter().enumerate() {
             let name = frame_name(i);
             let near = nearest_frame(&rec.frames, v.stamp);
-            let medium = &rec.frames[near].medium;
+            let medium = rec.frames[near].maps.load(w, h)?.medium;
             let full = rec.scene.render(
                 &v.camera,
                 Content::WithDynamicOf(near),
                 Water::With,
-                Some(medium),
+                Some(&medium),
             )?;
             held.write_rgb(
                 Layer::Images,
@@ -320,10 +415,9 @@ pub fn write(
     .iter()
     .map(|s| s.to_string())
     .chain(
-        rec.frames
-            .first()
-            .and_then(|f| f.confidence.as_ref())
-            .map(|_| "confidence/".to_string()),
+        dir.join("confidence")
+            .is_dir()
+            .then(|| "confidence/".to_string()),
     )
     .chain((!rec.novel_views.is_empty()).then(|| "heldout/".to_string()))
     .collect();
