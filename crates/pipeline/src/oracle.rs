@@ -267,8 +267,7 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         GaussianSet::default()
     } else {
         let vx = voxelize(&pts, &feats, &conf, cfg.voxel_size)?;
-        // The fused weights sum to just under one; renormalise the raw channels' scale-free
-        // parts is unnecessary: activation is applied to the averaged logits as the reference.
+        // Activated from the averaged raw channels, as AnySplat activates its fused logits.
         GaussianSet::activate(&vx.means, &vx.feats, 0, 0.0)?
     };
     Ok((
