@@ -34,6 +34,9 @@ pub struct OracleConfig {
     pub edge_rel_depth: f32,
     /// Confidence (log-weight) taken off silhouette pixels in the static fusion.
     pub edge_conf_penalty: f32,
+    /// Frames on each side whose view of a surface point is averaged into its colour (0: each
+    /// pixel keeps its own restored colour).
+    pub consensus_window: usize,
     /// Pixels within this many pixels of a dynamic one go to the frame's dynamic set, not the
     /// static scene (they mix the moving object into the background).
     pub guard_px: usize,
@@ -50,6 +53,7 @@ impl Default for OracleConfig {
             edge_rel_depth: 0.03,
             guard_px: 2,
             edge_conf_penalty: 5.0,
+            consensus_window: 12,
         }
     }
 }
@@ -161,6 +165,79 @@ pub fn dilate(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
     out
 }
 
+/// One frame's restored colours and geometry for the colour consensus.
+struct ConsensusFrame {
+    j: Vec<f32>,
+    depth: Vec<f32>,
+    /// Surface pixels whose colour can be trusted: transmission above the clamp, no water, no
+    /// moving object.
+    valid: Vec<bool>,
+    pose: [[f32; 4]; 3],
+    k: [f32; 4],
+}
+
+/// Each trusted pixel's colour averaged with the colours the same surface point has in the
+/// frames within `window` where it is visible (reprojection, depth test at 1.5 %): the recorded
+/// appearance of a surface differs slightly from view to view, and samples of different frames
+/// interleave on the surface; with one consensus colour they agree.
+fn consensus(
+    frames: &[ConsensusFrame],
+    w: usize,
+    h: usize,
+    window: usize,
+) -> Result<Vec<Vec<f32>>> {
+    let n = frames.len();
+    let mut out = Vec::with_capacity(n);
+    for (i, fi) in frames.iter().enumerate() {
+        let mut acc = fi.j.clone();
+        let mut cnt = vec![1f32; w * h];
+        let pts =
+            unproject(&fi.depth, w, h, fi.k, &fi.pose, PixelCentre::Centre).unwrap_or_default();
+        for (jdx, fj) in frames
+            .iter()
+            .enumerate()
+            .take((i + window + 1).min(n))
+            .skip(i.saturating_sub(window))
+        {
+            if jdx == i {
+                continue;
+            }
+            let r = &fj.pose;
+            for p in 0..w * h {
+                if !fi.valid[p] {
+                    continue;
+                }
+                let x = &pts[3 * p..3 * p + 3];
+                let c =
+                    [0, 1, 2].map(|a| r[a][0] * x[0] + r[a][1] * x[1] + r[a][2] * x[2] + r[a][3]);
+                if c[2] <= 1e-3 {
+                    continue;
+                }
+                let u = fj.k[0] * c[0] / c[2] + fj.k[2];
+                let v = fj.k[1] * c[1] / c[2] + fj.k[3];
+                if !(u >= 0.0 && v >= 0.0 && u < w as f32 && v < h as f32) {
+                    continue;
+                }
+                let q = v as usize * w + u as usize;
+                if !fj.valid[q] || (fj.depth[q] - c[2]).abs() > 0.015 * c[2] {
+                    continue;
+                }
+                for ch in 0..3 {
+                    acc[3 * p + ch] += fj.j[3 * q + ch];
+                }
+                cnt[p] += 1.0;
+            }
+        }
+        for p in 0..w * h {
+            for ch in 0..3 {
+                acc[3 * p + ch] /= cnt[p];
+            }
+        }
+        out.push(acc);
+    }
+    Ok(out)
+}
+
 /// The oracle scene of the frames of `gt` (recorded frames from `gt/images`).
 pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>>)> {
     let (w, h) = (gt.meta.width, gt.meta.height);
@@ -175,6 +252,46 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
     let mut dynamic = Vec::with_capacity(gt.len());
     let mut frames = Vec::with_capacity(gt.len());
     let mut restored = Vec::with_capacity(gt.len());
+    let agreed = if cfg.consensus_window > 0 {
+        let mut cf = Vec::with_capacity(gt.len());
+        for i in 0..gt.len() {
+            let obs = gt.rgb(Layer::Images, i)?;
+            let missing = |what: &str| {
+                PipelineError::Invalid(format!(
+                    "{}: oracle needs {what} for frame {i}",
+                    gt.root.display()
+                ))
+            };
+            let depth = gt.depth(i)?.ok_or_else(|| missing("depth"))?;
+            let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
+            let dyn_mask = gt
+                .mask(MaskKind::Dynamic, i)?
+                .ok_or_else(|| missing("masks/dynamic"))?;
+            let water = gt
+                .mask(MaskKind::Water, i)?
+                .ok_or_else(|| missing("masks/water"))?;
+            let soft = gt.dynamic_alpha(i)?;
+            let ok = nemosplat_medium::transmission_ok(&depth, &medium, DEFAULT_T_MIN)?;
+            let valid: Vec<bool> = (0..w * h)
+                .map(|p| {
+                    ok[p] && !water[p] && !dyn_mask[p] && soft.as_ref().is_none_or(|a| a[p] <= 0.01)
+                })
+                .collect();
+            let camera = gt.camera(i)?;
+            let k = gt.intrinsics(i);
+            let pose = camera.cam_from_world;
+            cf.push(ConsensusFrame {
+                j: restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
+                depth,
+                valid,
+                pose: [pose[0], pose[1], pose[2]],
+                k: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
+            });
+        }
+        Some(consensus(&cf, w, h, cfg.consensus_window)?)
+    } else {
+        None
+    };
     for i in 0..gt.len() {
         let missing = |what: &str| {
             PipelineError::Invalid(format!(
@@ -196,7 +313,10 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         let pose = camera.cam_from_world;
         let pose3 = [pose[0], pose[1], pose[2]];
         let kf = [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32];
-        let j = restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?;
+        let j = match &agreed {
+            Some(a) => a[i].clone(),
+            None => restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
+        };
         // Restoration above used the true depth; the Gaussians of silhouette pixels move to
         // the foreground surface.
         let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
