@@ -165,34 +165,72 @@ pub fn dilate(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
     out
 }
 
-/// One frame's restored colours and geometry for the colour consensus.
-struct ConsensusFrame {
+/// One ground-truth frame as the oracle uses it, loaded once.
+struct OracleFrame {
+    /// Restored colours `[H, W, 3]` (replaced by the consensus when enabled).
     j: Vec<f32>,
     depth: Vec<f32>,
+    dyn_mask: Vec<bool>,
+    water: Vec<bool>,
+    soft: Option<Vec<f32>>,
+    medium: nemosplat_medium::Medium,
     /// Surface pixels whose colour can be trusted: transmission above the clamp, no water, no
     /// moving object.
     valid: Vec<bool>,
+    camera: nemosplat_splat::Camera<f32>,
     pose: [[f32; 4]; 3],
     k: [f32; 4],
+}
+
+fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
+    let missing = |what: &str| {
+        PipelineError::Invalid(format!(
+            "{}: oracle needs {what} for frame {i}",
+            gt.root.display()
+        ))
+    };
+    let obs = gt.rgb(Layer::Images, i)?;
+    let depth = gt.depth(i)?.ok_or_else(|| missing("depth"))?;
+    let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
+    let dyn_mask = gt
+        .mask(MaskKind::Dynamic, i)?
+        .ok_or_else(|| missing("masks/dynamic"))?;
+    let water = gt
+        .mask(MaskKind::Water, i)?
+        .ok_or_else(|| missing("masks/water"))?;
+    let soft = gt.dynamic_alpha(i)?;
+    let ok = nemosplat_medium::transmission_ok(&depth, &medium, DEFAULT_T_MIN)?;
+    let valid = (0..depth.len())
+        .map(|p| ok[p] && !water[p] && !dyn_mask[p] && soft.as_ref().is_none_or(|a| a[p] <= 0.01))
+        .collect();
+    let camera = gt.camera(i)?;
+    let k = gt.intrinsics(i);
+    let pose = camera.cam_from_world;
+    Ok(OracleFrame {
+        j: restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
+        depth,
+        dyn_mask,
+        water,
+        soft,
+        medium,
+        valid,
+        pose: [pose[0], pose[1], pose[2]],
+        k: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
+        camera,
+    })
 }
 
 /// Each trusted pixel's colour averaged with the colours the same surface point has in the
 /// frames within `window` where it is visible (reprojection, depth test at 1.5 %): the recorded
 /// appearance of a surface differs slightly from view to view, and samples of different frames
 /// interleave on the surface; with one consensus colour they agree.
-fn consensus(
-    frames: &[ConsensusFrame],
-    w: usize,
-    h: usize,
-    window: usize,
-) -> Result<Vec<Vec<f32>>> {
+fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Result<Vec<Vec<f32>>> {
     let n = frames.len();
     let mut out = Vec::with_capacity(n);
     for (i, fi) in frames.iter().enumerate() {
         let mut acc = fi.j.clone();
         let mut cnt = vec![1f32; w * h];
-        let pts =
-            unproject(&fi.depth, w, h, fi.k, &fi.pose, PixelCentre::Centre).unwrap_or_default();
+        let pts = unproject(&fi.depth, w, h, fi.k, &fi.pose, PixelCentre::Centre)?;
         for (jdx, fj) in frames
             .iter()
             .enumerate()
@@ -252,71 +290,28 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
     let mut dynamic = Vec::with_capacity(gt.len());
     let mut frames = Vec::with_capacity(gt.len());
     let mut restored = Vec::with_capacity(gt.len());
-    let agreed = if cfg.consensus_window > 0 {
-        let mut cf = Vec::with_capacity(gt.len());
-        for i in 0..gt.len() {
-            let obs = gt.rgb(Layer::Images, i)?;
-            let missing = |what: &str| {
-                PipelineError::Invalid(format!(
-                    "{}: oracle needs {what} for frame {i}",
-                    gt.root.display()
-                ))
-            };
-            let depth = gt.depth(i)?.ok_or_else(|| missing("depth"))?;
-            let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
-            let dyn_mask = gt
-                .mask(MaskKind::Dynamic, i)?
-                .ok_or_else(|| missing("masks/dynamic"))?;
-            let water = gt
-                .mask(MaskKind::Water, i)?
-                .ok_or_else(|| missing("masks/water"))?;
-            let soft = gt.dynamic_alpha(i)?;
-            let ok = nemosplat_medium::transmission_ok(&depth, &medium, DEFAULT_T_MIN)?;
-            let valid: Vec<bool> = (0..w * h)
-                .map(|p| {
-                    ok[p] && !water[p] && !dyn_mask[p] && soft.as_ref().is_none_or(|a| a[p] <= 0.01)
-                })
-                .collect();
-            let camera = gt.camera(i)?;
-            let k = gt.intrinsics(i);
-            let pose = camera.cam_from_world;
-            cf.push(ConsensusFrame {
-                j: restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
-                depth,
-                valid,
-                pose: [pose[0], pose[1], pose[2]],
-                k: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
-            });
+    let mut loaded = (0..gt.len())
+        .map(|i| load_frame(gt, i))
+        .collect::<Result<Vec<_>>>()?;
+    if cfg.consensus_window > 0 {
+        let agreed = consensus(&loaded, w, h, cfg.consensus_window)?;
+        for (f, j) in loaded.iter_mut().zip(agreed) {
+            f.j = j;
         }
-        Some(consensus(&cf, w, h, cfg.consensus_window)?)
-    } else {
-        None
-    };
-    for i in 0..gt.len() {
-        let missing = |what: &str| {
-            PipelineError::Invalid(format!(
-                "{}: oracle needs {what} for frame {i}",
-                gt.root.display()
-            ))
-        };
-        let obs = gt.rgb(Layer::Images, i)?;
-        let depth = gt.depth(i)?.ok_or_else(|| missing("depth"))?;
-        let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
-        let dyn_mask = gt
-            .mask(MaskKind::Dynamic, i)?
-            .ok_or_else(|| missing("masks/dynamic"))?;
-        let water = gt
-            .mask(MaskKind::Water, i)?
-            .ok_or_else(|| missing("masks/water"))?;
-        let camera = gt.camera(i)?;
-        let k = gt.intrinsics(i);
-        let pose = camera.cam_from_world;
-        let pose3 = [pose[0], pose[1], pose[2]];
-        let kf = [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32];
-        let j = match &agreed {
-            Some(a) => a[i].clone(),
-            None => restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
-        };
+    }
+    for (i, fr) in loaded.into_iter().enumerate() {
+        let OracleFrame {
+            j,
+            depth,
+            dyn_mask,
+            water,
+            soft,
+            medium,
+            camera,
+            pose: pose3,
+            k: kf,
+            ..
+        } = fr;
         // Restoration above used the true depth; the Gaussians of silhouette pixels move to
         // the foreground surface.
         let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
@@ -332,7 +327,6 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         // Any visible trace of a moving object (the soft mask when the ground truth has one:
         // tiny or translucent animals never reach one half) keeps the pixel out of the static
         // scene, with a guard ring around it.
-        let soft = gt.dynamic_alpha(i)?;
         let touched: Vec<bool> = match &soft {
             Some(a) => a
                 .iter()
