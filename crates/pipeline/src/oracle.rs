@@ -277,7 +277,12 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
 }
 
 /// The oracle scene of the frames of `gt` (recorded frames from `gt/images`).
-pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>>)> {
+/// Also returns each frame's ground-truth maps (depth, dynamic mask, water, medium), the
+/// oracle's "predictions".
+pub fn build(
+    gt: &Sequence,
+    cfg: &OracleConfig,
+) -> Result<(Scene4D, Vec<crate::outputs::FrameMaps>)> {
     let (w, h) = (gt.meta.width, gt.meta.height);
     let water_depth = gt
         .meta
@@ -289,7 +294,7 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
     let (mut pts, mut feats, mut conf) = (Vec::new(), Vec::new(), Vec::new());
     let mut dynamic = Vec::with_capacity(gt.len());
     let mut frames = Vec::with_capacity(gt.len());
-    let mut restored = Vec::with_capacity(gt.len());
+    let mut truth = Vec::with_capacity(gt.len());
     let mut loaded = (0..gt.len())
         .map(|i| load_frame(gt, i))
         .collect::<Result<Vec<_>>>()?;
@@ -373,9 +378,18 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
         frames.push(SceneFrame {
             camera,
             stamp: gt.meta.frames[i].stamp,
-            medium: Some(medium),
+            medium: Some(medium.clone()),
         });
-        restored.push(j);
+        truth.push(crate::outputs::FrameMaps {
+            depth: depth_true,
+            confidence: None,
+            dynamic_prob: dyn_mask
+                .iter()
+                .map(|&m| if m { 1.0 } else { 0.0 })
+                .collect(),
+            water,
+            medium,
+        });
     }
     let static_set = if conf.is_empty() {
         GaussianSet::default()
@@ -391,53 +405,33 @@ pub fn build(gt: &Sequence, cfg: &OracleConfig) -> Result<(Scene4D, Vec<Vec<f32>
             frames,
             water_depth,
         },
-        restored,
+        truth,
     ))
 }
 
 /// The whole oracle reconstruction of `gt`: the scene, the per-frame "predictions" (the ground
 /// truth itself) and the held-out poses as novel views.
 pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::Reconstruction> {
-    use crate::outputs::{FrameMaps, FramePrediction, MapsStore, NovelView, Reconstruction};
+    use crate::outputs::{FramePrediction, MapsStore, NovelView, Reconstruction};
     let t0 = std::time::Instant::now();
-    let (scene, _restored) = build(gt, cfg)?;
+    let (scene, truth) = build(gt, cfg)?;
     let build_s = t0.elapsed().as_secs_f64();
     let poses = gt
         .poses
         .as_ref()
         .ok_or_else(|| PipelineError::Invalid(format!("{}: no poses", gt.root.display())))?;
-    let mut frames = Vec::with_capacity(gt.len());
-    for i in 0..gt.len() {
-        let missing = |what: &str| {
-            PipelineError::Invalid(format!(
-                "{}: oracle needs {what} for frame {i}",
-                gt.root.display()
-            ))
-        };
-        let dyn_mask = gt
-            .mask(MaskKind::Dynamic, i)?
-            .ok_or_else(|| missing("masks/dynamic"))?;
-        let medium = gt.medium(i)?.ok_or_else(|| missing("the medium"))?;
-        frames.push(FramePrediction {
+    let frames = truth
+        .into_iter()
+        .enumerate()
+        .map(|(i, maps)| FramePrediction {
             name: gt.meta.frames[i].name.clone(),
             stamp: gt.meta.frames[i].stamp,
             cam_from_world: poses[i],
             intrinsics: gt.intrinsics(i),
-            b_inf: medium.b_inf,
-            maps: MapsStore::Memory(Box::new(FrameMaps {
-                depth: gt.depth(i)?.ok_or_else(|| missing("depth"))?,
-                confidence: None,
-                dynamic_prob: dyn_mask
-                    .iter()
-                    .map(|&m| if m { 1.0 } else { 0.0 })
-                    .collect(),
-                water: gt
-                    .mask(MaskKind::Water, i)?
-                    .ok_or_else(|| missing("masks/water"))?,
-                medium,
-            })),
-        });
-    }
+            b_inf: maps.medium.b_inf,
+            maps: MapsStore::Memory(Box::new(maps)),
+        })
+        .collect();
     let mut novel_views = Vec::new();
     if let Some(h) = gt.heldout()? {
         for i in 0..h.len() {
