@@ -250,6 +250,8 @@ struct FwdBlock<T> {
     b: [T; LANES],
     d: [T; LANES],
     t: [T; LANES],
+    /// Camera z of the Gaussian that took the transmittance to 0.5 or below (0 until then).
+    med: [T; LANES],
     /// 1 once the lane stopped (lanes outside the image start stopped).
     done: [u32; LANES],
     n_contrib: [u32; LANES],
@@ -264,6 +266,9 @@ pub struct RasterOut<T> {
     /// rgb and accumulated depth (no background yet).
     pub(crate) color: Vec<[T; 4]>,
     pub(crate) t_final: Vec<T>,
+    /// Median depth: camera z of the Gaussian at which the transmittance first reaches 0.5
+    /// (0 where it never does).
+    pub(crate) median: Vec<T>,
     pub(crate) n_contrib: Vec<u32>,
     /// Number of entries of the tile list up to and including the last composited one.
     pub(crate) last: Vec<u32>,
@@ -423,6 +428,7 @@ fn composite_block<T: Real>(
     let amax = T::c(ALPHA_MAX);
     let thr = T::c(ALPHA_THRESHOLD);
     let t_stop = T::c(T_STOP);
+    let half = T::c(0.5);
     let zero = T::zero();
     let mut stops = 0u32;
     for k in 0..LANES {
@@ -441,6 +447,8 @@ fn composite_block<T: Real>(
         o.g[k] = o.g[k] + s.col[1] * w;
         o.b[k] = o.b[k] + s.col[2] * w;
         o.d[k] = o.d[k] + s.z * w;
+        let crosses = ok & (t0 > half) & (next_t <= half);
+        o.med[k] = if crosses { s.z } else { o.med[k] };
         o.t[k] = if contrib { next_t } else { t0 };
         o.n_contrib[k] += contrib as u32;
         o.last[k] = if contrib { li1 } else { o.last[k] };
@@ -465,6 +473,7 @@ fn forward_tile<T: Real>(
             b: [T::zero(); LANES],
             d: [T::zero(); LANES],
             t: [T::one(); LANES],
+            med: [T::zero(); LANES],
             done: std::array::from_fn(|k| ((i % bpr) * LANES + k >= tw) as u32),
             n_contrib: [0; LANES],
             last: [0; LANES],
@@ -521,6 +530,7 @@ pub(crate) fn rasterize_forward<T: Real>(
     let mut res = RasterOut {
         color: vec![[T::zero(); 4]; n],
         t_final: vec![T::one(); n],
+        median: vec![T::zero(); n],
         n_contrib: vec![0; n],
         last: vec![0; n],
     };
@@ -528,12 +538,13 @@ pub(crate) fn rasterize_forward<T: Real>(
     res.color
         .par_chunks_mut(band)
         .zip(res.t_final.par_chunks_mut(band))
+        .zip(res.median.par_chunks_mut(band))
         .zip(res.n_contrib.par_chunks_mut(band))
         .zip(res.last.par_chunks_mut(band))
         .enumerate()
         .for_each_init(
             RowLists::new,
-            |lists, (ty, (((color, t_final), n_contrib), last))| {
+            |lists, (ty, ((((color, t_final), median), n_contrib), last))| {
                 lists.build(bins, ty);
                 for tx in 0..bins.tiles_x {
                     let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
@@ -547,6 +558,7 @@ pub(crate) fn rasterize_forward<T: Real>(
                             let g = (py - y0) * width + px;
                             color[g] = [o.r[k], o.g[k], o.b[k], o.d[k]];
                             t_final[g] = o.t[k];
+                            median[g] = o.med[k];
                             n_contrib[g] = o.n_contrib[k];
                             last[g] = o.last[k];
                         }

@@ -20,6 +20,7 @@ pub struct ReferenceImages<T> {
     pub alpha: Vec<T>,
     pub depth: Vec<T>,
     pub depth_expected: Vec<T>,
+    pub depth_median: Vec<T>,
     pub n_contrib: Vec<u32>,
 }
 
@@ -106,6 +107,7 @@ pub fn render_reference<T: Real>(
         alpha: vec![T::zero(); n],
         depth: vec![T::zero(); n],
         depth_expected: vec![T::zero(); n],
+        depth_median: vec![T::zero(); n],
         n_contrib: vec![0; n],
     };
     for py in 0..camera.height {
@@ -121,6 +123,10 @@ pub fn render_reference<T: Real>(
                     acc[k] = acc[k] + g.color[k] * w;
                 }
                 acc[3] = acc[3] + g.depth * w;
+                let half = T::c(0.5);
+                if c.t > half && c.t * (T::one() - c.alpha) <= half {
+                    out.depth_median[p] = g.depth;
+                }
             }
             for k in 0..3 {
                 out.rgb[3 * p + k] = acc[k] + tf * settings.background[k];

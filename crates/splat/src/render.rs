@@ -82,6 +82,10 @@ pub struct Render<T: Real> {
     pub depth: Vec<T>,
     /// `[H, W]`: depth / max(alpha, 1e-10).
     pub depth_expected: Vec<T>,
+    /// `[H, W]`: median depth, the camera z of the Gaussian at which the transmittance first
+    /// reaches 0.5 (0 where the alpha stays below one half). Unlike the expected depth it never
+    /// lies between two surfaces at a silhouette. Forward only: no gradient flows through it.
+    pub depth_median: Vec<T>,
     /// `[H, W]`: number of Gaussians composited at each pixel.
     pub n_contrib: Vec<u32>,
     /// `[N]`: per-Gaussian projection results.
@@ -148,6 +152,7 @@ pub fn render<T: Real>(
             *e = acc[3] / (*a).max(T::c(1e-10));
         });
     let n_contrib = raster.n_contrib.clone();
+    let depth_median = raster.median.clone();
     let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
     let timings = RenderTimings {
         validate_ms: ms(t_start, t0),
@@ -164,6 +169,7 @@ pub fn render<T: Real>(
         alpha,
         depth,
         depth_expected,
+        depth_median,
         n_contrib,
         projected,
         bins,

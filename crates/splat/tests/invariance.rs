@@ -230,6 +230,7 @@ fn tile_rasterizer_matches_the_reference() {
             ("rgb", &r.rgb, &rr.rgb),
             ("alpha", &r.alpha, &rr.alpha),
             ("depth", &r.depth, &rr.depth),
+            ("depth_median", &r.depth_median, &rr.depth_median),
         ] {
             for (x, y) in a.iter().zip(b.iter()) {
                 assert!(
@@ -237,6 +238,13 @@ fn tile_rasterizer_matches_the_reference() {
                     "seed {seed}: {name} {x} vs reference {y}"
                 );
             }
+        }
+        // The median depth is one Gaussian's depth, found exactly where the alpha passes 1/2.
+        for (p, (&a, &m)) in r.alpha.iter().zip(&r.depth_median).enumerate() {
+            assert!(
+                (a > 0.5) == (m > 0.0),
+                "seed {seed}: pixel {p} alpha {a} but median depth {m}"
+            );
         }
         let c = cots(cam.width * cam.height);
         let gref =
