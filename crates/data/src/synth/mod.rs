@@ -9,7 +9,9 @@
 //! dynamic pixel, the medium and the pose; plus a nested `heldout/` sequence at half-frame times
 //! between training frames.
 //!
-//! Depth convention: `D` is the rasterizer's expected depth where alpha >= 0.5 and
+//! Depth convention: `D` is the rasterizer's median depth (the camera z of the Gaussian at which
+//! the transmittance reaches 1/2: at a silhouette, the surface covering the pixel rather than
+//! the expected depth's blend of the two, which lies in empty space) where alpha >= 0.5 and
 //! [`WATER_DEPTH`] elsewhere (open water: the formation model then gives `B_inf`). Images, depth
 //! and medium therefore obey the formation model exactly, pixel by pixel, as NemoSplat's own
 //! renderer assumes (paper, Problem Formulation).
@@ -353,8 +355,10 @@ impl World {
             }
         }
         let water_mask: Vec<bool> = full.alpha.iter().map(|&a| a < 0.5).collect();
+        // Median depth: a pixel where two surfaces blend at a silhouette takes the depth of the
+        // one that covers it, never a depth between them (where nothing is).
         let depth: Vec<f32> = full
-            .depth_expected
+            .depth_median
             .iter()
             .zip(&water_mask)
             .map(|(&d, &w)| if w { WATER_DEPTH } else { d })

@@ -306,25 +306,36 @@ fn rock(
     }
 }
 
-/// A branching (staghorn-like) coral colony: recursive tapered branches of small Gaussians.
+/// A branching (staghorn-like) coral colony: recursive tapered branches, each a tube of surface
+/// discs with a cap at the tips. Discs rather than one blob per step: a blob's soft falloff makes
+/// half of a thin branch semi-transparent, so its depth and colour would mix with the reef behind
+/// it differently from every viewpoint; a tube of opaque discs is a surface, as a coral is.
 fn branching_coral(b: &mut Builder, base: V3, colour: V3, rng: &mut ChaCha8Rng) {
     let mut stack = vec![(base, [0.0, 0.0, 1.0], 0.045f64, 0usize)];
     let tip = tint(colour, 1.25);
     while let Some((start, dir, radius, level)) = stack.pop() {
         let len = rng.gen_range(0.12..0.26) * (1.0 - 0.12 * level as f64);
-        let steps = ((len / (radius * 0.9)).ceil() as usize).max(2);
+        let spacing = (radius * 0.7).max(0.016);
+        let rings = ((len / spacing).ceil() as usize).max(2);
+        let around = ((std::f64::consts::TAU * radius / spacing).ceil() as usize).max(6);
         let f = frame_from_z(dir, [1.0, 0.0, 0.0]);
-        for s in 0..steps {
-            let u = (s as f64 + 0.5) / steps as f64;
-            let p = add(start, scale(dir, len * u));
+        for r in 0..rings {
+            let u = (r as f64 + 0.5) / rings as f64;
             let c = mix(colour, tip, (level as f64 + u) / 5.0);
-            b.push(
-                p,
-                [radius, radius, len / steps as f64 * 0.8],
-                &f,
-                0.95,
-                shade(c, dir, 0.6),
-            );
+            let axis = add(start, scale(dir, len * u));
+            for k in 0..around {
+                let a = std::f64::consts::TAU * (k as f64 + 0.5 * (r % 2) as f64) / around as f64;
+                let nrm = add(scale(f[0], a.cos()), scale(f[1], a.sin()));
+                let p = add(axis, scale(nrm, radius));
+                let disc = frame_from_z(nrm, dir);
+                b.push(
+                    p,
+                    [spacing * 0.8, spacing * 0.8, spacing * 0.25],
+                    &disc,
+                    0.97,
+                    shade(c, nrm, 0.6),
+                );
+            }
         }
         let end = add(start, scale(dir, len));
         if level < 4 {
@@ -337,6 +348,14 @@ fn branching_coral(b: &mut Builder, base: V3, colour: V3, rng: &mut ChaCha8Rng) 
                 let nd = normalize(add(nd, [0.0, 0.0, 0.25]));
                 stack.push((end, nd, radius * 0.8, level + 1));
             }
+        } else {
+            b.push(
+                end,
+                [radius, radius, radius * 0.3],
+                &f,
+                0.97,
+                shade(tip, dir, 0.6),
+            );
         }
     }
 }
