@@ -174,9 +174,12 @@ struct OracleFrame {
     water: Vec<bool>,
     soft: Option<Vec<f32>>,
     medium: nemosplat_medium::Medium,
-    /// Surface pixels whose colour can be trusted: transmission above the clamp, no water, no
-    /// moving object.
-    valid: Vec<bool>,
+    /// Static surface pixels (no water, no trace of a moving object), trusted or not.
+    surface: Vec<bool>,
+    /// Per channel `[H, W, 3]`: the inverse variance of the restored colour, `t^2` (8-bit noise
+    /// in `I` is divided by the transmission `t`), or 0 where `t` is below the clamp and the
+    /// restored channel is biased.
+    weight: Vec<f32>,
     camera: nemosplat_splat::Camera<f32>,
     pose: [[f32; 4]; 3],
     k: [f32; 4],
@@ -199,9 +202,18 @@ fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
         .mask(MaskKind::Water, i)?
         .ok_or_else(|| missing("masks/water"))?;
     let soft = gt.dynamic_alpha(i)?;
-    let ok = nemosplat_medium::transmission_ok(&depth, &medium, DEFAULT_T_MIN)?;
-    let valid = (0..depth.len())
-        .map(|p| ok[p] && !water[p] && !dyn_mask[p] && soft.as_ref().is_none_or(|a| a[p] <= 0.01))
+    let surface: Vec<bool> = (0..depth.len())
+        .map(|p| !water[p] && !dyn_mask[p] && soft.as_ref().is_none_or(|a| a[p] <= 0.01))
+        .collect();
+    let weight = (0..3 * depth.len())
+        .map(|k| {
+            let t = (-medium.beta_d[k] * depth[k / 3]).exp();
+            if t >= DEFAULT_T_MIN {
+                t * t
+            } else {
+                0.0
+            }
+        })
         .collect();
     let camera = gt.camera(i)?;
     let k = gt.intrinsics(i);
@@ -213,23 +225,29 @@ fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
         water,
         soft,
         medium,
-        valid,
+        surface,
+        weight,
         pose: [pose[0], pose[1], pose[2]],
         k: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
         camera,
     })
 }
 
-/// Each trusted pixel's colour averaged with the colours the same surface point has in the
-/// frames within `window` where it is visible (reprojection, depth test at 1.5 %): the recorded
-/// appearance of a surface differs slightly from view to view, and samples of different frames
-/// interleave on the surface; with one consensus colour they agree.
+/// Each static surface pixel's colour averaged with the colours the same surface point has in
+/// the frames within `window` where it is visible (reprojection, depth test at 1.5 %): the
+/// recorded appearance of a surface differs slightly from view to view, and samples of different
+/// frames interleave on the surface; with one consensus colour they agree. The average weighs
+/// each channel by its inverse variance `t^2`, so a close, clear view of a point outweighs a far,
+/// murky one, and a channel restored below the clamp (biased) counts only when no view has it
+/// above; such pixels then take the colour their point has in the clearer frames.
 fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Result<Vec<Vec<f32>>> {
     let n = frames.len();
     let mut out = Vec::with_capacity(n);
     for (i, fi) in frames.iter().enumerate() {
-        let mut acc = fi.j.clone();
-        let mut cnt = vec![1f32; w * h];
+        let mut acc: Vec<f64> = (0..3 * w * h)
+            .map(|k| f64::from(fi.weight[k]) * f64::from(fi.j[k]))
+            .collect();
+        let mut wsum: Vec<f64> = fi.weight.iter().map(|&x| f64::from(x)).collect();
         let pts = unproject(&fi.depth, w, h, fi.k, &fi.pose, PixelCentre::Centre)?;
         for (jdx, fj) in frames
             .iter()
@@ -242,7 +260,7 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
             }
             let r = &fj.pose;
             for p in 0..w * h {
-                if !fi.valid[p] {
+                if !fi.surface[p] {
                     continue;
                 }
                 let x = &pts[3 * p..3 * p + 3];
@@ -257,21 +275,26 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
                     continue;
                 }
                 let q = v as usize * w + u as usize;
-                if !fj.valid[q] || (fj.depth[q] - c[2]).abs() > 0.015 * c[2] {
+                if !fj.surface[q] || (fj.depth[q] - c[2]).abs() > 0.015 * c[2] {
                     continue;
                 }
                 for ch in 0..3 {
-                    acc[3 * p + ch] += fj.j[3 * q + ch];
+                    let wt = f64::from(fj.weight[3 * q + ch]);
+                    acc[3 * p + ch] += wt * f64::from(fj.j[3 * q + ch]);
+                    wsum[3 * p + ch] += wt;
                 }
-                cnt[p] += 1.0;
             }
         }
-        for p in 0..w * h {
-            for ch in 0..3 {
-                acc[3 * p + ch] /= cnt[p];
-            }
-        }
-        out.push(acc);
+        let agreed = (0..3 * w * h)
+            .map(|k| {
+                if fi.surface[k / 3] && wsum[k] > 0.0 {
+                    (acc[k] / wsum[k]) as f32
+                } else {
+                    fi.j[k]
+                }
+            })
+            .collect();
+        out.push(agreed);
     }
     Ok(out)
 }
@@ -531,7 +554,19 @@ pub fn score(pred: &Sequence, gt: &Sequence) -> Result<OracleScores> {
                 let m = gh.medium(i)?.ok_or_else(|| {
                     PipelineError::Invalid("held-out views without medium".into())
                 })?;
-                let ok = transmission_ok(&depth, &m, DEFAULT_T_MIN)?;
+                // The recorded depth is that of whatever is in front: where a moving object
+                // covers the static scene, it says nothing of the transmission to the static
+                // surface behind, so those pixels are not scored.
+                let covered = gh.mask(MaskKind::Dynamic, i)?;
+                let soft = gh.dynamic_alpha(i)?;
+                let ok: Vec<bool> = transmission_ok(&depth, &m, DEFAULT_T_MIN)?
+                    .into_iter()
+                    .enumerate()
+                    .map(|(p, ok)| {
+                        ok && covered.as_ref().is_none_or(|c| !c[p])
+                            && soft.as_ref().is_none_or(|a| a[p] <= 0.01)
+                    })
+                    .collect();
                 accumulate(
                     &ph.rgb(Layer::Static, i)?.data,
                     &gh.rgb(Layer::Static, i)?.data,
