@@ -116,11 +116,67 @@ impl Lpips {
         Ok(Lpips { net, convs, lins })
     }
 
+    /// The same network with its weights in `dtype` (float64 for finite-difference checks of
+    /// the gradient; the metric itself runs in float32 as the reference does).
+    pub fn to_dtype(&self, dtype: candle_core::DType) -> Result<Lpips> {
+        let convs = self
+            .convs
+            .iter()
+            .map(|c| {
+                Ok(Conv {
+                    weight: c.weight.to_dtype(dtype).map_err(cerr)?,
+                    bias: c.bias.to_dtype(dtype).map_err(cerr)?,
+                    stride: c.stride,
+                    pad: c.pad,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let lins = self
+            .lins
+            .iter()
+            .map(|l| l.to_dtype(dtype).map_err(cerr))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Lpips {
+            net: self.net,
+            convs,
+            lins,
+        })
+    }
+
     fn conv_relu(&self, x: &Tensor, i: usize) -> candle_core::Result<Tensor> {
         let c = &self.convs[i];
         x.conv2d(&c.weight, c.pad, c.stride, 1, 1)?
             .broadcast_add(&c.bias)?
             .relu()
+    }
+
+    /// AlexNet's overlapping 3x3 / stride 2 max-pool as the maximum of nine strided
+    /// `index_select`s: the same values as candle's `max_pool2d_with_stride(3, 2)`, which has no
+    /// backward when the kernel and stride differ. `[N, C, H, W]`.
+    fn max_pool_3s2(x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        if h < 3 || w < 3 {
+            return Err(candle_core::Error::Msg(format!(
+                "LPIPS max-pool needs at least 3x3 features, got {h}x{w}"
+            )));
+        }
+        let (ho, wo) = ((h - 3) / 2 + 1, (w - 3) / 2 + 1);
+        let idx = |off: usize, n: usize| {
+            let v: Vec<u32> = (0..n).map(|i| (off + 2 * i) as u32).collect();
+            Tensor::from_vec(v, n, x.device())
+        };
+        let mut out: Option<Tensor> = None;
+        for dy in 0..3 {
+            let rows = x.index_select(&idx(dy, ho)?, 2)?;
+            for dx in 0..3 {
+                let v = rows.index_select(&idx(dx, wo)?, 3)?;
+                out = Some(match out {
+                    None => v,
+                    Some(o) => o.maximum(&v)?,
+                });
+            }
+        }
+        out.ok_or_else(|| candle_core::Error::Msg("empty pooling window".into()))
     }
 
     /// The five feature taps of an image batch `[1, 3, H, W]` already scaled.
@@ -130,9 +186,9 @@ impl Lpips {
             LpipsNet::Alex => {
                 let x = self.conv_relu(x, 0)?;
                 t.push(x.clone());
-                let x = self.conv_relu(&x.max_pool2d_with_stride(3, 2)?, 1)?;
+                let x = self.conv_relu(&Self::max_pool_3s2(&x)?, 1)?;
                 t.push(x.clone());
-                let x = self.conv_relu(&x.max_pool2d_with_stride(3, 2)?, 2)?;
+                let x = self.conv_relu(&Self::max_pool_3s2(&x)?, 2)?;
                 t.push(x.clone());
                 let x = self.conv_relu(&x, 3)?;
                 t.push(x.clone());
@@ -156,15 +212,63 @@ impl Lpips {
         Ok(t)
     }
 
-    fn input(img: &[f32], w: usize, h: usize) -> candle_core::Result<Tensor> {
-        let shift = Tensor::from_slice(&[-0.030f32, -0.088, -0.188], (1, 3, 1, 1), &Device::Cpu)?;
-        let scale = Tensor::from_slice(&[0.458f32, 0.448, 0.450], (1, 3, 1, 1), &Device::Cpu)?;
-        let x = Tensor::from_slice(img, (h, w, 3), &Device::Cpu)?
-            .permute((2, 0, 1))?
-            .unsqueeze(0)?
-            .contiguous()?;
+    /// `[S, H, W, 3]` in [0, 1] to the network's `[S, 3, H, W]` input: `2x - 1`, then LPIPS's
+    /// scaling layer.
+    fn input_tensor(x: &Tensor) -> candle_core::Result<Tensor> {
+        let dev = x.device();
+        let shift = Tensor::from_slice(&[-0.030f32, -0.088, -0.188], (1, 3, 1, 1), dev)?
+            .to_dtype(x.dtype())?;
+        let scale = Tensor::from_slice(&[0.458f32, 0.448, 0.450], (1, 3, 1, 1), dev)?
+            .to_dtype(x.dtype())?;
+        let x = x.permute((0, 3, 1, 2))?;
         let x = ((x * 2.0)? - 1.0)?;
         x.broadcast_sub(&shift)?.broadcast_div(&scale)
+    }
+
+    /// LPIPS of two image batches `[S, H, W, 3]` (or one image `[H, W, 3]`) in [0, 1], float32,
+    /// as a tensor `[S]` (or a scalar) built from differentiable ops only (conv, ReLU, max-pool,
+    /// sqrt), so it serves as the perceptual term of the rendering loss (paper, Media-Aware
+    /// Gaussian Predictor) as well as the metric.
+    pub fn distance_tensor(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        if a.dims() != b.dims() || !(a.rank() == 3 || a.rank() == 4) || a.dims()[a.rank() - 1] != 3
+        {
+            return Err(EvalError::Shape(format!(
+                "LPIPS takes two [S, H, W, 3] or [H, W, 3] images of one shape, got {:?} and {:?}",
+                a.dims(),
+                b.dims()
+            )));
+        }
+        let single = a.rank() == 3;
+        let run = || -> candle_core::Result<Tensor> {
+            let (a4, b4) = if single {
+                (a.unsqueeze(0)?, b.unsqueeze(0)?)
+            } else {
+                (a.clone(), b.clone())
+            };
+            let ta = self.taps(&Self::input_tensor(&a4)?)?;
+            let tb = self.taps(&Self::input_tensor(&b4)?)?;
+            let mut total: Option<Tensor> = None;
+            for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
+                let unit = |f: &Tensor| -> candle_core::Result<Tensor> {
+                    let n = (f.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-10)?;
+                    f.broadcast_div(&n)
+                };
+                let d = (unit(fa)? - unit(fb)?)?.sqr()?;
+                // Per image: the linear layer, then the spatial mean.
+                let v = d.broadcast_mul(lin)?.sum(1)?.flatten_from(1)?.mean(1)?;
+                total = Some(match total {
+                    None => v,
+                    Some(t) => (t + v)?,
+                });
+            }
+            let t = total.ok_or_else(|| candle_core::Error::Msg("no LPIPS layer".into()))?;
+            if single {
+                t.squeeze(0)
+            } else {
+                Ok(t)
+            }
+        };
+        run().map_err(cerr)
     }
 
     /// LPIPS distance of two images `[H, W, 3]` in [0, 1] (float32, as the reference runs it).
@@ -174,25 +278,9 @@ impl Lpips {
                 "images must both be [{h}, {w}, 3]"
             )));
         }
-        let run = || -> candle_core::Result<f64> {
-            let ta = self.taps(&Self::input(a, w, h)?)?;
-            let tb = self.taps(&Self::input(b, w, h)?)?;
-            let mut total = 0f64;
-            for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
-                let unit = |f: &Tensor| -> candle_core::Result<Tensor> {
-                    let n = (f.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-10)?;
-                    f.broadcast_div(&n)
-                };
-                let d = (unit(fa)? - unit(fb)?)?.sqr()?;
-                let v = d
-                    .broadcast_mul(lin)?
-                    .sum_keepdim(1)?
-                    .mean_all()?
-                    .to_scalar::<f32>()?;
-                total += v as f64;
-            }
-            Ok(total)
-        };
-        run().map_err(cerr)
+        let ta = Tensor::from_slice(a, (h, w, 3), &Device::Cpu).map_err(cerr)?;
+        let tb = Tensor::from_slice(b, (h, w, 3), &Device::Cpu).map_err(cerr)?;
+        let d = self.distance_tensor(&ta, &tb)?;
+        Ok(f64::from(d.to_scalar::<f32>().map_err(cerr)?))
     }
 }
