@@ -12,6 +12,7 @@ mod quality_cmd;
 mod reconstruct_cmd;
 mod render_cmd;
 mod synth_cmd;
+mod train_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -44,6 +45,8 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Synthesise an underwater sequence with full ground truth (dataset format).
     Synth(synth_cmd::SynthArgs),
+    /// Train the network (staged schedule, checkpoints, exact resume, loss log and curve).
+    Train(train_cmd::TrainArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -79,5 +82,6 @@ fn run() -> Result<()> {
         Command::Eval(e) => eval_cmd::run(e),
         Command::Convert(c) => convert_cmd::run(c),
         Command::Reconstruct(r) => reconstruct_cmd::run(r),
+        Command::Train(t) => train_cmd::run(t),
     }
 }

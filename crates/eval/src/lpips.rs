@@ -145,6 +145,22 @@ impl Lpips {
 
     fn conv_relu(&self, x: &Tensor, i: usize) -> candle_core::Result<Tensor> {
         let c = &self.convs[i];
+        if c.stride > 1 {
+            // Same values as `conv2d(pad, stride)`, with the padding explicit and the rows and
+            // columns no window reaches cut off: candle's conv2d backward has no output
+            // padding, so its input gradient would be short by `(H + 2p - k) % stride`.
+            let k = c.weight.dim(2)?;
+            let x = x
+                .pad_with_zeros(2, c.pad, c.pad)?
+                .pad_with_zeros(3, c.pad, c.pad)?;
+            let (_, _, h, w) = x.dims4()?;
+            let used = |n: usize| (n.saturating_sub(k) / c.stride) * c.stride + k;
+            let x = x.narrow(2, 0, used(h))?.narrow(3, 0, used(w))?;
+            return x
+                .conv2d(&c.weight, 0, c.stride, 1, 1)?
+                .broadcast_add(&c.bias)?
+                .relu();
+        }
         x.conv2d(&c.weight, c.pad, c.stride, 1, 1)?
             .broadcast_add(&c.bias)?
             .relu()

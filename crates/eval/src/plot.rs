@@ -295,3 +295,85 @@ pub fn plot_trajectories(
     cv.text(lx + 38, ly, "ESTIMATE (ALIGNED)", 2, EST_COLOUR);
     cv
 }
+
+/// Line plot of several series `(name, points (x, y), colour)` on a log10 y axis (losses span
+/// decades), with ticks at the powers of ten, a legend and a title. Non-positive or non-finite
+/// values are skipped.
+pub fn plot_curves(
+    series: &[(String, Vec<(f64, f64)>, [u8; 3])],
+    title: &str,
+    x_label: &str,
+    width: usize,
+    height: usize,
+) -> Canvas {
+    let mut cv = Canvas::new(width, height);
+    let ok = |p: &&(f64, f64)| p.0.is_finite() && p.1.is_finite() && p.1 > 0.0;
+    let pts = || series.iter().flat_map(|s| s.1.iter().filter(ok));
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in pts() {
+        let ly = y.log10();
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(ly);
+        y1 = y1.max(ly);
+    }
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, -1.0, 0.0);
+    }
+    let (y0, y1) = (y0.floor(), y1.ceil().max(y0.floor() + 1.0));
+    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    let (ml, mr, mt, mb) = (80i64, 170i64, 40i64, 50i64);
+    let pw = (width as i64 - ml - mr).max(10);
+    let ph = (height as i64 - mt - mb).max(10);
+    let tx = |x: f64| ml + ((x - x0) / (x1 - x0) * pw as f64).round() as i64;
+    let ty = |ly: f64| mt + ph - ((ly - y0) / (y1 - y0) * ph as f64).round() as i64;
+    let axis = [90, 90, 90];
+    cv.line((ml, mt), (ml, mt + ph), 0, axis);
+    cv.line((ml, mt + ph), (ml + pw, mt + ph), 0, axis);
+    let mut e = y0;
+    while e <= y1 + 1e-9 {
+        let y = ty(e);
+        cv.line((ml - 4, y), (ml + pw, y), 0, [225, 225, 225]);
+        let label = format!("1E{}", e as i64);
+        let lw = text_width(&label, 1);
+        cv.text(ml - 8 - lw, y - 3, &label, 1, axis);
+        e += 1.0;
+    }
+    let step = nice_step(x1 - x0, 6.0);
+    let mut x = (x0 / step).ceil() * step;
+    while x <= x1 + 1e-9 {
+        let px = tx(x);
+        cv.line((px, mt + ph), (px, mt + ph + 4), 0, axis);
+        let label = format!("{}", x as i64);
+        cv.text(
+            px - text_width(&label, 1) / 2,
+            mt + ph + 10,
+            &label,
+            1,
+            axis,
+        );
+        x += step;
+    }
+    cv.text(
+        ml + pw / 2 - text_width(x_label, 1) / 2,
+        mt + ph + 26,
+        x_label,
+        1,
+        axis,
+    );
+    cv.text(ml, 14, title, 2, [20, 20, 20]);
+    for (k, (name, points, colour)) in series.iter().enumerate() {
+        let mut last: Option<(i64, i64)> = None;
+        for p in points.iter().filter(ok) {
+            let q = (tx(p.0), ty(p.1.log10()));
+            if let Some(l) = last {
+                cv.line(l, q, 0, *colour);
+            }
+            last = Some(q);
+        }
+        let ly = mt + 6 + 16 * k as i64;
+        cv.line((ml + pw + 14, ly + 3), (ml + pw + 34, ly + 3), 1, *colour);
+        cv.text(ml + pw + 40, ly, &name.to_uppercase(), 1, [20, 20, 20]);
+    }
+    cv
+}

@@ -140,6 +140,79 @@ pub fn attach(agg: &mut Aggregator, cfg: &LoraConfig) -> Result<Vec<Var>> {
     Ok(vars)
 }
 
+/// The checkpoint key of each adapted linear (`aggregator.frame_blocks.3.attn.qkv`), in the
+/// order [`attach`] creates adapters: per layer the frame block then the global block, per block
+/// the targets in `cfg` order.
+pub fn adapted_keys(depth: usize, cfg: &LoraConfig) -> Result<Vec<String>> {
+    let layers: Vec<usize> = cfg.layers.clone().unwrap_or_else(|| (0..depth).collect());
+    let mut keys = Vec::new();
+    for &i in &layers {
+        if i >= depth {
+            return Err(crate::ModelError::Invalid(format!(
+                "LoRA layer {i} >= depth {depth}"
+            )));
+        }
+        for kind in ["frame_blocks", "global_blocks"] {
+            for t in &cfg.targets {
+                let name = match t {
+                    LoraTarget::Qkv => "attn.qkv",
+                    LoraTarget::Proj => "attn.proj",
+                    LoraTarget::Fc1 => "mlp.fc1",
+                    LoraTarget::Fc2 => "mlp.fc2",
+                };
+                keys.push(format!("aggregator.{kind}.{i}.{name}"));
+            }
+        }
+    }
+    Ok(keys)
+}
+
+/// Attaches existing adapter variables (`a: [r, in]`, `b: [out, r]`, one pair per key of
+/// [`adapted_keys`], in that order) to a freshly built aggregator: how a trainer that rebuilds
+/// the network each step keeps training the same adapters.
+pub fn attach_vars(agg: &mut Aggregator, cfg: &LoraConfig, pairs: &[(Var, Var)]) -> Result<()> {
+    let depth = agg.frame_blocks.len();
+    let layers: Vec<usize> = cfg.layers.clone().unwrap_or_else(|| (0..depth).collect());
+    let mut it = pairs.iter();
+    let scale = cfg.alpha / cfg.rank.max(1) as f64;
+    for &i in &layers {
+        for blk in [&mut agg.frame_blocks[i], &mut agg.global_blocks[i]] {
+            for t in &cfg.targets {
+                let l = match t {
+                    LoraTarget::Qkv => &mut blk.attn.qkv,
+                    LoraTarget::Proj => &mut blk.attn.proj,
+                    LoraTarget::Fc1 => &mut blk.mlp.fc1,
+                    LoraTarget::Fc2 => &mut blk.mlp.fc2,
+                };
+                let (a, b) = it.next().ok_or_else(|| {
+                    crate::ModelError::Invalid("fewer LoRA adapters than adapted linears".into())
+                })?;
+                let (input, output) = l.dims()?;
+                if a.dims() != [cfg.rank, input] || b.dims() != [output, cfg.rank] {
+                    return Err(crate::ModelError::Invalid(format!(
+                        "LoRA adapter of layer {i} is {:?} x {:?}, expected [{}, {input}] x [{output}, {}]",
+                        a.dims(),
+                        b.dims(),
+                        cfg.rank,
+                        cfg.rank
+                    )));
+                }
+                l.lora = Some(Lora {
+                    a: a.clone(),
+                    b: b.clone(),
+                    scale,
+                });
+            }
+        }
+    }
+    if it.next().is_some() {
+        return Err(crate::ModelError::Invalid(
+            "more LoRA adapters than adapted linears".into(),
+        ));
+    }
+    Ok(())
+}
+
 /// Detaches every backbone parameter (tokenizer and aggregator) from the graph: they receive no
 /// gradient (the frozen backbone of stage 2). Adapters are untouched.
 pub fn freeze_backbone(agg: &mut Aggregator) {

@@ -110,6 +110,19 @@ pub struct NemoSplatNet {
     pub media_head: MediaHead,
 }
 
+/// Everything predicted for a clip, as tensors on the autograd graph (for training).
+#[derive(Clone, Debug)]
+pub struct ClipOutput {
+    /// Pose iterations `[B, S, 9]`, depth `[B, S, H, W, 1]`, confidence `[B, S, H, W]`.
+    pub geometry: crate::geometry::GeometryOutput,
+    /// Raw Gaussian channels `[B, S, C, H, W]`.
+    pub raw_gaussians: Tensor,
+    /// `P_dyn`, water `[B*S, H, W]`, unit embeddings `[B*S, E, H, W]`.
+    pub disentangler: crate::disentangler::DisentanglerOutput,
+    /// `beta_d`, `beta_b: [B*S, H, W, 3]`, `b_inf: [B*S, 3]`.
+    pub media: crate::media_head::MediaOutput,
+}
+
 /// Everything predicted for one frame, as plain arrays at the model-input size `h x w`.
 #[derive(Clone, Debug)]
 pub struct FrameOutput {
@@ -158,6 +171,25 @@ impl NemoSplatNet {
             )?,
             media_head: MediaHead::load(&vb.pp("media_head"), d, &config.media, g.patch_size)?,
             config: config.clone(),
+        })
+    }
+
+    /// A whole clip `images: [B, S, 3, H, W]` in [0, 1] at once (block-causal attention, equal
+    /// to streaming it with [`Self::step`]), every output a tensor that gradients flow through.
+    pub fn forward_clip(&self, images: &Tensor) -> Result<ClipOutput> {
+        let (_, _, _, h, w) = images.dims5()?;
+        let geometry = self.geometry.forward_batch(images)?;
+        let start = self.config.geometry.patch_start();
+        let raw_gaussians = self
+            .gaussian_head
+            .forward(&geometry.tokens, images, start)?;
+        let disentangler = self.disentangler.forward(&geometry.tokens, images, start)?;
+        let media = self.media_head.forward(&geometry.tokens, start, h, w)?;
+        Ok(ClipOutput {
+            geometry,
+            raw_gaussians,
+            disentangler,
+            media,
         })
     }
 

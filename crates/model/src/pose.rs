@@ -66,3 +66,71 @@ pub fn intrinsics_in_original(k: [f64; 4], scale_x: f64, scale_y: f64, crop_top:
         (k[3] + crop_top) / scale_y,
     ]
 }
+
+/// The inverse of [`decode`] (VGGT's `extri_intri_to_pose_encoding`), for training targets:
+/// `cam_from_world` (`[R | t]`, relative to the first frame) and focal lengths in model-input
+/// pixels of a `height x width` input to `[t, q_xyzw, fov_h, fov_w]`, the quaternion unit with
+/// `w >= 0` (the sign the reference's `mat_to_quat` picks).
+pub fn encode(
+    cam_from_world: &[[f64; 4]; 3],
+    fx: f64,
+    fy: f64,
+    height: usize,
+    width: usize,
+) -> [f32; 9] {
+    let r = |i: usize, j: usize| cam_from_world[i][j];
+    // Shepperd's method: the largest of the four squared components first, for stability.
+    let tr = r(0, 0) + r(1, 1) + r(2, 2);
+    let cands = [
+        1.0 + tr,
+        1.0 + r(0, 0) - r(1, 1) - r(2, 2),
+        1.0 - r(0, 0) + r(1, 1) - r(2, 2),
+        1.0 - r(0, 0) - r(1, 1) + r(2, 2),
+    ];
+    let k = (0..4)
+        .max_by(|&a, &b| cands[a].total_cmp(&cands[b]))
+        .unwrap_or(0);
+    let s = 2.0 * cands[k].max(1e-12).sqrt();
+    let (mut x, mut y, mut z, mut w) = match k {
+        0 => (
+            (r(2, 1) - r(1, 2)) / s,
+            (r(0, 2) - r(2, 0)) / s,
+            (r(1, 0) - r(0, 1)) / s,
+            s / 4.0,
+        ),
+        1 => (
+            s / 4.0,
+            (r(0, 1) + r(1, 0)) / s,
+            (r(0, 2) + r(2, 0)) / s,
+            (r(2, 1) - r(1, 2)) / s,
+        ),
+        2 => (
+            (r(0, 1) + r(1, 0)) / s,
+            s / 4.0,
+            (r(1, 2) + r(2, 1)) / s,
+            (r(0, 2) - r(2, 0)) / s,
+        ),
+        _ => (
+            (r(0, 2) + r(2, 0)) / s,
+            (r(1, 2) + r(2, 1)) / s,
+            s / 4.0,
+            (r(1, 0) - r(0, 1)) / s,
+        ),
+    };
+    if w < 0.0 {
+        (x, y, z, w) = (-x, -y, -z, -w);
+    }
+    let fov_h = 2.0 * ((height as f64 / 2.0) / fy).atan();
+    let fov_w = 2.0 * ((width as f64 / 2.0) / fx).atan();
+    [
+        r(0, 3) as f32,
+        r(1, 3) as f32,
+        r(2, 3) as f32,
+        x as f32,
+        y as f32,
+        z as f32,
+        w as f32,
+        fov_h as f32,
+        fov_w as f32,
+    ]
+}

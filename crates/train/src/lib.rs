@@ -7,7 +7,12 @@
 //! What is not (yet): the two-stage schedule, the optimiser, checkpoints and the `train`
 //! command; no model weights are trained or shipped by this crate so far.
 
+pub mod data;
 pub mod losses;
+pub mod optim;
+pub mod params;
+pub mod step;
+pub mod trainer;
 
 /// Errors of the training library.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +31,8 @@ pub enum TrainError {
     Medium(#[from] nemosplat_medium::MediumError),
     #[error(transparent)]
     Eval(#[from] nemosplat_eval::EvalError),
+    #[error(transparent)]
+    Model(#[from] nemosplat_model::ModelError),
 }
 
 /// Result alias of this crate.
