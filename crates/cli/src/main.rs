@@ -5,7 +5,9 @@
 mod alloc;
 mod bench;
 mod bench_model;
+mod benchmark_cmd;
 mod convert_cmd;
+mod demo_cmd;
 mod eval_cmd;
 mod progress;
 mod quality_cmd;
@@ -45,6 +47,12 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Synthesise an underwater sequence with full ground truth (dataset format).
     Synth(synth_cmd::SynthArgs),
+    /// Synthesise an unseen sequence, reconstruct it with the shipped model, score it and
+    /// compare with baselines (the README's main command).
+    Demo(demo_cmd::DemoArgs),
+    /// A trained model's reconstructions against simple baselines (ATE, depth AbsRel, mask
+    /// IoU, novel views, restoration): benchmark.md / benchmark.json.
+    Benchmark(benchmark_cmd::BenchmarkArgs),
     /// Train the network (staged schedule, checkpoints, exact resume, loss log and curve).
     Train(train_cmd::TrainArgs),
     /// Benchmarks that print a table of medians and peak memory.
@@ -83,5 +91,7 @@ fn run() -> Result<()> {
         Command::Convert(c) => convert_cmd::run(c),
         Command::Reconstruct(r) => reconstruct_cmd::run(r),
         Command::Train(t) => train_cmd::run(t),
+        Command::Benchmark(b) => benchmark_cmd::run(b),
+        Command::Demo(d) => demo_cmd::run(d),
     }
 }

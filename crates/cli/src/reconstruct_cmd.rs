@@ -41,6 +41,11 @@ pub struct ReconstructArgs {
     /// Keep one frame in N.
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Also render novel views at the held-out timestamps of this sequence (its `heldout/`),
+    /// posed by interpolating the predicted poses of the frames around each: views between
+    /// input frames, scored by `eval --split heldout`. Only timestamps are read.
+    #[arg(long)]
+    pub novel_stamps_from: Option<PathBuf>,
     /// Stop after this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -120,18 +125,57 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
 fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
     use nemosplat_pipeline::network::{self, NetworkConfig};
-    let Some(model) = &a.model else {
-        bail!("no trained NemoSplat model ships yet: pass --model PATH (a checkpoint), --model small (random weights, to test the pipeline) or --oracle GT_DIR");
+    let model = match &a.model {
+        Some(m) => m.clone(),
+        None => {
+            let p = default_model_path();
+            if !p.is_file() {
+                bail!(
+                    "the shipped model {} is missing (scripts/train_default.sh trains it): pass --model PATH (a checkpoint), --model small (random weights, to test the pipeline) or --oracle GT_DIR",
+                    p.display()
+                );
+            }
+            p.display().to_string()
+        }
     };
-    // Check the input before any output is touched.
+    let model = &model;
+    // Check the inputs before any output is touched.
     let input = nemosplat_data::Input::open(&a.input)
         .with_context(|| format!("reading {}", a.input.display()))?;
+    let novel_stamps = match &a.novel_stamps_from {
+        None => None,
+        Some(dir) => {
+            let seq = nemosplat_data::Sequence::open(dir)
+                .with_context(|| format!("reading {}", dir.display()))?;
+            let held = seq
+                .heldout()?
+                .with_context(|| format!("{} has no heldout/ views", dir.display()))?;
+            Some(
+                held.meta
+                    .frames
+                    .iter()
+                    .map(|f| f.stamp)
+                    .collect::<Vec<f64>>(),
+            )
+        }
+    };
     let (cfg_name, path) = match NemoSplatConfig::preset(model) {
         Some(_) => (model.clone(), None),
         None => (a.config.clone(), Some(PathBuf::from(model))),
     };
-    let Some(mut cfg) = NemoSplatConfig::preset(&cfg_name) else {
-        bail!("unknown configuration {cfg_name:?} (tiny, small, full)");
+    // A trained model carries its configuration beside it (`model.json`).
+    let beside = path.as_ref().map(|p| p.with_extension("json"));
+    let mut cfg = match beside.as_ref().filter(|j| j.is_file()) {
+        Some(j) => {
+            let text =
+                std::fs::read_to_string(j).with_context(|| format!("reading {}", j.display()))?;
+            serde_json::from_str::<NemoSplatConfig>(&text)
+                .with_context(|| format!("{}: not a NemoSplat configuration", j.display()))?
+        }
+        None => match NemoSplatConfig::preset(&cfg_name) {
+            Some(c) => c,
+            None => bail!("unknown configuration {cfg_name:?} (tiny, small, full)"),
+        },
     };
     use nemosplat_model::text::{ClipText, MiniLm, TextEncoder};
     let encoder: Option<Box<dyn TextEncoder>> = match (&a.prompt, &a.clip) {
@@ -200,6 +244,9 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     if let Some(p) = &a.prompt {
         rec.provenance["prompt_text"] = serde_json::json!(p);
     }
+    if let Some(st) = &novel_stamps {
+        rec.novel_views = outputs::novel_views_at(&rec, st);
+    }
     bar.finish_and_clear();
     rec.timings.insert(0, ("load model".into(), load_s));
     let n = rec.frames.len();
@@ -221,6 +268,18 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
+}
+
+/// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors` of the
+/// source tree the binary was built from.
+pub fn default_model_path() -> PathBuf {
+    match std::env::var_os("NEMOSPLAT_MODEL") {
+        Some(p) => PathBuf::from(p),
+        None => PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../models/small/model.safetensors"
+        )),
+    }
 }
 
 /// Writes the reconstruction with a progress bar.

@@ -79,7 +79,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         last = Some(rec);
     }
     bar.finish_and_clear();
-    if done > 0 && tr.position.global_step % tr.config.checkpoint_every.max(1) as u64 != 0 {
+    if done > 0
+        && !tr
+            .position
+            .global_step
+            .is_multiple_of(tr.config.checkpoint_every.max(1) as u64)
+    {
         tr.checkpoint()?;
     }
     loss_curve(&a.out.join("log.jsonl"), &a.out.join("loss_curve.png"))?;

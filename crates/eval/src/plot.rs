@@ -296,11 +296,14 @@ pub fn plot_trajectories(
     cv
 }
 
+/// One curve of [`plot_curves`]: its name, its points `(x, y)` and its colour.
+pub type Series = (String, Vec<(f64, f64)>, [u8; 3]);
+
 /// Line plot of several series `(name, points (x, y), colour)` on a log10 y axis (losses span
 /// decades), with ticks at the powers of ten, a legend and a title. Non-positive or non-finite
 /// values are skipped.
 pub fn plot_curves(
-    series: &[(String, Vec<(f64, f64)>, [u8; 3])],
+    series: &[Series],
     title: &str,
     x_label: &str,
     width: usize,

@@ -115,12 +115,30 @@ pub struct NemoSplatNet {
 pub struct ClipOutput {
     /// Pose iterations `[B, S, 9]`, depth `[B, S, H, W, 1]`, confidence `[B, S, H, W]`.
     pub geometry: crate::geometry::GeometryOutput,
-    /// Raw Gaussian channels `[B, S, C, H, W]`.
-    pub raw_gaussians: Tensor,
-    /// `P_dyn`, water `[B*S, H, W]`, unit embeddings `[B*S, E, H, W]`.
-    pub disentangler: crate::disentangler::DisentanglerOutput,
-    /// `beta_d`, `beta_b: [B*S, H, W, 3]`, `b_inf: [B*S, 3]`.
-    pub media: crate::media_head::MediaOutput,
+    /// Raw Gaussian channels `[B, S, C, H, W]` (when asked for).
+    pub raw_gaussians: Option<Tensor>,
+    /// `P_dyn`, water `[B*S, H, W]`, unit embeddings `[B*S, E, H, W]` (when asked for).
+    pub disentangler: Option<crate::disentangler::DisentanglerOutput>,
+    /// `beta_d`, `beta_b: [B*S, H, W, 3]`, `b_inf: [B*S, 3]` (when asked for).
+    pub media: Option<crate::media_head::MediaOutput>,
+}
+
+/// Which heads [`NemoSplatNet::forward_clip`] runs besides the geometry estimator (a training
+/// stage that trains and scores only some of them skips the others' cost).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Heads {
+    pub gaussian: bool,
+    pub disentangler: bool,
+    pub media: bool,
+}
+
+impl Heads {
+    /// Every head.
+    pub const ALL: Heads = Heads {
+        gaussian: true,
+        disentangler: true,
+        media: true,
+    };
 }
 
 /// Everything predicted for one frame, as plain arrays at the model-input size `h x w`.
@@ -176,15 +194,28 @@ impl NemoSplatNet {
 
     /// A whole clip `images: [B, S, 3, H, W]` in [0, 1] at once (block-causal attention, equal
     /// to streaming it with [`Self::step`]), every output a tensor that gradients flow through.
-    pub fn forward_clip(&self, images: &Tensor) -> Result<ClipOutput> {
+    pub fn forward_clip(&self, images: &Tensor, heads: Heads) -> Result<ClipOutput> {
         let (_, _, _, h, w) = images.dims5()?;
         let geometry = self.geometry.forward_batch(images)?;
         let start = self.config.geometry.patch_start();
-        let raw_gaussians = self
-            .gaussian_head
-            .forward(&geometry.tokens, images, start)?;
-        let disentangler = self.disentangler.forward(&geometry.tokens, images, start)?;
-        let media = self.media_head.forward(&geometry.tokens, start, h, w)?;
+        let raw_gaussians = if heads.gaussian {
+            Some(
+                self.gaussian_head
+                    .forward(&geometry.tokens, images, start)?,
+            )
+        } else {
+            None
+        };
+        let disentangler = if heads.disentangler {
+            Some(self.disentangler.forward(&geometry.tokens, images, start)?)
+        } else {
+            None
+        };
+        let media = if heads.media {
+            Some(self.media_head.forward(&geometry.tokens, start, h, w)?)
+        } else {
+            None
+        };
         Ok(ClipOutput {
             geometry,
             raw_gaussians,

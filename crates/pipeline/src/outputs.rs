@@ -450,3 +450,130 @@ pub fn write(
     let _: PathBuf = writer.finish()?;
     Ok(summary)
 }
+
+/// Rotation matrix to a unit quaternion `[w, x, y, z]` (Shepperd), for interpolation.
+fn quat_of(m: &Mat4) -> [f64; 4] {
+    let tr = m[0][0] + m[1][1] + m[2][2];
+    let q = if tr > 0.0 {
+        let s = 2.0 * (1.0 + tr).sqrt();
+        [
+            s / 4.0,
+            (m[2][1] - m[1][2]) / s,
+            (m[0][2] - m[2][0]) / s,
+            (m[1][0] - m[0][1]) / s,
+        ]
+    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
+        let s = 2.0 * (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt();
+        [
+            (m[2][1] - m[1][2]) / s,
+            s / 4.0,
+            (m[0][1] + m[1][0]) / s,
+            (m[0][2] + m[2][0]) / s,
+        ]
+    } else if m[1][1] > m[2][2] {
+        let s = 2.0 * (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt();
+        [
+            (m[0][2] - m[2][0]) / s,
+            (m[0][1] + m[1][0]) / s,
+            s / 4.0,
+            (m[1][2] + m[2][1]) / s,
+        ]
+    } else {
+        let s = 2.0 * (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt();
+        [
+            (m[1][0] - m[0][1]) / s,
+            (m[0][2] + m[2][0]) / s,
+            (m[1][2] + m[2][1]) / s,
+            s / 4.0,
+        ]
+    };
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+    q.map(|v| v / n)
+}
+
+/// The camera pose between `a` and `b` at fraction `t`: rotation by slerp, camera centre by
+/// linear interpolation (both `cam_from_world`).
+pub fn interpolate_pose(a: &Mat4, b: &Mat4, t: f64) -> Mat4 {
+    let (qa, mut qb) = (quat_of(a), quat_of(b));
+    let mut d: f64 = qa.iter().zip(&qb).map(|(x, y)| x * y).sum();
+    if d < 0.0 {
+        qb = qb.map(|v| -v);
+        d = -d;
+    }
+    let q = if d > 0.9995 {
+        let q: Vec<f64> = qa.iter().zip(&qb).map(|(x, y)| x + t * (y - x)).collect();
+        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+    } else {
+        let th = d.acos();
+        let (sa, sb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
+        [0, 1, 2, 3].map(|i| sa * qa[i] + sb * qb[i])
+    };
+    let [w, x, y, z] = q;
+    let r = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    // Camera centres c = -R^T t.
+    let centre = |m: &Mat4| [0, 1, 2].map(|i| -(0..3).map(|k| m[k][i] * m[k][3]).sum::<f64>());
+    let (ca, cb) = (centre(a), centre(b));
+    let c = [0, 1, 2].map(|i| ca[i] + t * (cb[i] - ca[i]));
+    let mut m = [[0.0; 4]; 4];
+    for i in 0..3 {
+        m[i][..3].copy_from_slice(&r[i]);
+        m[i][3] = -(0..3).map(|k| r[i][k] * c[k]).sum::<f64>();
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+/// Novel views at `stamps` (seconds) between the reconstructed frames, posed by interpolating
+/// the two frames around each stamp (clamped to the first and last), with the earlier frame's
+/// intrinsics: views "between input frames" in the reconstruction's own coordinates.
+pub fn novel_views_at(rec: &Reconstruction, stamps: &[f64]) -> Vec<NovelView> {
+    let f = &rec.frames;
+    stamps
+        .iter()
+        .enumerate()
+        .filter(|_| !f.is_empty())
+        .map(|(i, &s)| {
+            let k = f.iter().rposition(|p| p.stamp <= s).unwrap_or(0);
+            let (a, b) = (&f[k], &f[(k + 1).min(f.len() - 1)]);
+            let t = if b.stamp > a.stamp {
+                ((s - a.stamp) / (b.stamp - a.stamp)).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let m = interpolate_pose(&a.cam_from_world, &b.cam_from_world, t);
+            let file = nemosplat_splat::CameraFile {
+                width: rec.width,
+                height: rec.height,
+                fx: a.intrinsics.fx,
+                fy: a.intrinsics.fy,
+                cx: a.intrinsics.cx,
+                cy: a.intrinsics.cy,
+                cam_from_world: m,
+                near: 0.01,
+                far: 1e10,
+            };
+            NovelView {
+                name: frame_name(i),
+                stamp: s,
+                camera: file.to_camera(),
+            }
+        })
+        .collect()
+}

@@ -19,7 +19,7 @@ use crate::data::Clip;
 use crate::losses::*;
 use crate::{Result, TrainError};
 use candle_core::{DType, Device, Tensor};
-use nemosplat_model::nemosplat::{ClipOutput, NemoSplatNet};
+use nemosplat_model::nemosplat::{ClipOutput, Heads, NemoSplatNet};
 use nemosplat_splat::autograd::{rasterize, Intrinsics};
 use nemosplat_splat::RenderSettings;
 use serde::{Deserialize, Serialize};
@@ -136,7 +136,12 @@ pub fn clip_loss(
     obj: &Objective,
     teacher: Option<&TeacherTargets>,
 ) -> Result<StepLoss> {
-    let out = net.forward_clip(&clip.images)?;
+    let heads = Heads {
+        gaussian: stage == Stage::Full,
+        disentangler: stage != Stage::Geometry,
+        media: stage == Stage::Full,
+    };
+    let out = net.forward_clip(&clip.images, heads)?;
     let w = &obj.weights;
     let mut acc = Acc {
         total: None,
@@ -177,8 +182,7 @@ pub fn clip_loss(
             l_ssi(&depth, &clip.depth, Some(&clip.depth_valid))?,
         )?;
     }
-    if matches!(stage, Stage::Disentangler | Stage::Full) {
-        let d = &out.disentangler;
+    if let Some(d) = &out.disentangler {
         acc.add("dyn", w.dyn_mask, l_dyn(&d.dynamic_prob, &clip.dynamic)?)?;
         acc.add(
             "wat",
@@ -246,16 +250,23 @@ fn render_terms(
     let w = &obj.weights;
     let (s, h, wd) = depth.dims3()?;
     let (hh, wh) = (h.div_ceil(2), wd.div_ceil(2));
-    let c = out.raw_gaussians.dim(2)?;
-    // [S, H, W, C] raw channels, then the half grid.
-    let raw = out
+    let missing = |what: &str| TrainError::Invalid(format!("the rendering terms need the {what}"));
+    let raw_g = out
         .raw_gaussians
-        .reshape((s, c, h, wd))?
-        .permute((0, 2, 3, 1))?;
+        .as_ref()
+        .ok_or_else(|| missing("Gaussian head"))?;
+    let dis = out
+        .disentangler
+        .as_ref()
+        .ok_or_else(|| missing("disentangler"))?;
+    let media = out.media.as_ref().ok_or_else(|| missing("media head"))?;
+    let c = raw_g.dim(2)?;
+    // [S, H, W, C] raw channels, then the half grid.
+    let raw = raw_g.reshape((s, c, h, wd))?.permute((0, 2, 3, 1))?;
     let raw = half(&raw)?.reshape((s, hh * wh, c))?;
     let d_half = half(depth)?; // [S, hh, wh]
-    let p_dyn = half(&out.disentangler.dynamic_prob)?.detach();
-    let p_wat = half(&out.disentangler.water_prob)?.detach();
+    let p_dyn = half(&dis.dynamic_prob)?.detach();
+    let p_wat = half(&dis.water_prob)?.detach();
     let k = clip.k;
     let dev = Device::Cpu;
     // Camera rays of the half grid at full-resolution pixel (2x, 2y), no half-pixel offset
@@ -329,8 +340,8 @@ fn render_terms(
     let bg = Tensor::zeros(3, DType::F32, &dev)?;
     // Open water lies this far (normalised units): e^{-beta * far} is 0 for any trained beta.
     let far = 100.0f64;
-    let beta_d = half(&out.media.beta_d)?;
-    let beta_b = half(&out.media.beta_b)?;
+    let beta_d = half(&media.beta_d)?;
+    let beta_b = half(&media.beta_b)?;
     let i_raw = half(&clip.i_raw)?;
     let water_gt = half(&clip.water)?;
     let mut obs = Vec::with_capacity(s);
@@ -377,7 +388,7 @@ fn render_terms(
         )?;
         let j_gs = r.rgb.clamp(0.0, 1.0)?; // [hh, wh, 3]
         let d_form = (r.depth.clone() + (r.alpha.affine(-1.0, 1.0)? * far)?)?;
-        let b_inf = out.media.b_inf.get(i)?;
+        let b_inf = media.b_inf.get(i)?;
         let bd = beta_d.get(i)?;
         let bb = beta_b.get(i)?;
         obs.push(nemosplat_medium::formation::form_tensor(
@@ -422,12 +433,12 @@ fn render_terms(
         let far_mask = water_gt.get(i)?;
         add(
             &mut binf,
-            l_binf(&out.media.b_inf.get(i)?, &i_raw.get(i)?, &far_mask)?,
+            l_binf(&media.b_inf.get(i)?, &i_raw.get(i)?, &far_mask)?,
         )?;
     }
     acc.add("b_inf", w.water * w.b_inf, per(binf)?)?;
-    acc.add("jerlov", w.water * w.jerlov, l_jerlov(&out.media.beta_d)?)?;
-    let tv = (l_tv(&out.media.beta_d)? + l_tv(&out.media.beta_b)?)?;
+    acc.add("jerlov", w.water * w.jerlov, l_jerlov(&media.beta_d)?)?;
+    let tv = (l_tv(&media.beta_d)? + l_tv(&media.beta_b)?)?;
     acc.add("tv", w.water * w.tv, tv)?;
     Ok(())
 }

@@ -427,8 +427,8 @@ impl Trainer {
         Ok(net)
     }
 
-    /// One step; returns its record, or None when the schedule is done.
-    pub fn step(&mut self) -> Result<Option<StepRecord>> {
+    /// Moves to the stage of the next step (entering it); None when the schedule is done.
+    fn current_plan(&mut self) -> Result<Option<StagePlan>> {
         while let Some(plan) = self.stage() {
             if self.position.step_in_stage < plan.steps {
                 break;
@@ -444,7 +444,18 @@ impl Trainer {
         if self.position.step_in_stage == 0 && self.position.stage_index == 0 {
             self.enter_stage()?;
         }
-        let t0 = std::time::Instant::now();
+        Ok(Some(plan))
+    }
+
+    /// The loss of the next step's clip and its gradients, without updating anything.
+    fn loss_and_grads(
+        &mut self,
+        plan: &StagePlan,
+    ) -> Result<(
+        crate::step::StepLoss,
+        candle_core::backprop::GradStore,
+        String,
+    )> {
         let clip = draw(
             &self.seqs,
             &self.config.clips,
@@ -465,6 +476,41 @@ impl Trainer {
         };
         let loss = clip_loss(&net, &clip, plan.stage, &obj, teacher.as_ref())?;
         let grads = loss.total.backward()?;
+        Ok((loss, grads, clip.source))
+    }
+
+    /// Gradient L2 norm of every parameter for the next step's clip (None: no gradient reached
+    /// it), without updating anything: which tensors a stage trains, seen from the graph.
+    pub fn probe_gradients(&mut self) -> Result<BTreeMap<String, Option<f64>>> {
+        let Some(plan) = self.current_plan()? else {
+            return Err(TrainError::Invalid("the schedule is done".into()));
+        };
+        let (_, grads, _) = self.loss_and_grads(&plan)?;
+        let mut out = BTreeMap::new();
+        for (k, v) in self.store.vars() {
+            let g = match grads.get(v.as_tensor()) {
+                Some(g) => Some(f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?).sqrt()),
+                None => None,
+            };
+            out.insert(k.to_string(), g);
+        }
+        for (k, t) in &self.store.frozen {
+            let g = match grads.get(t) {
+                Some(g) => Some(f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?).sqrt()),
+                None => None,
+            };
+            out.insert(format!("frozen:{k}"), g);
+        }
+        Ok(out)
+    }
+
+    /// One step; returns its record, or None when the schedule is done.
+    pub fn step(&mut self) -> Result<Option<StepRecord>> {
+        let Some(plan) = self.current_plan()? else {
+            return Ok(None);
+        };
+        let t0 = std::time::Instant::now();
+        let (loss, grads, source) = self.loss_and_grads(&plan)?;
         let lr = learning_rate(&self.config.optim, self.position.step_in_stage, plan.steps);
         let vars = self.store.vars();
         let info = self.adam.step(&vars, &grads, lr)?;
@@ -474,7 +520,7 @@ impl Trainer {
             lr,
             grad_norm: info.grad_norm,
             seconds: t0.elapsed().as_secs_f64(),
-            clip: clip.source,
+            clip: source,
             terms: loss.terms,
         };
         self.position.global_step += 1;
@@ -494,7 +540,10 @@ impl Trainer {
         let stage_end = self.position.step_in_stage == plan.steps;
         if stage_end
             || (self.config.checkpoint_every > 0
-                && self.position.global_step % self.config.checkpoint_every as u64 == 0)
+                && self
+                    .position
+                    .global_step
+                    .is_multiple_of(self.config.checkpoint_every as u64))
         {
             self.checkpoint()?;
         }
@@ -621,7 +670,7 @@ pub fn loss_curve(log: &Path, png: &Path) -> Result<()> {
     // Total first, then the terms; a running mean of 10 steps keeps the curves readable.
     let mut names: Vec<String> = series.keys().cloned().collect();
     names.sort_by_key(|n| (n != "total", n.clone()));
-    let s: Vec<(String, Vec<(f64, f64)>, [u8; 3])> = names
+    let s: Vec<nemosplat_eval::plot::Series> = names
         .iter()
         .enumerate()
         .map(|(i, n)| {

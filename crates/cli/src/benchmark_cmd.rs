@@ -1,0 +1,392 @@
+//! `nemosplat benchmark --pred DIR --gt DIR`: a trained model's reconstructions (network mode,
+//! with `--novel-stamps-from GT`) against simple baselines, per sequence and on average:
+//!
+//! | metric | model | baseline |
+//! |---|---|---|
+//! | ATE RMSE after Sim(3) alignment | predicted poses | every frame at the identity |
+//! | depth AbsRel after per-frame median scaling | predicted depth | a constant depth |
+//! | dynamic-mask IoU | predicted mask | no pixel dynamic |
+//! | novel views between frames, PSNR / SSIM / LPIPS | rendered `I_obs` | the nearest input frame |
+//! | restored J against the clean ground truth, PSNR | `clean/` | the raw input |
+//!
+//! Depth and J are scored on ground-truth surface pixels (not open water: J is black there by
+//! definition, the raw frame shows water). Writes `benchmark.json` and `benchmark.md`.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use nemosplat_data::io::write_atomic;
+use nemosplat_data::{Layer, MaskKind, Sequence};
+use nemosplat_eval::ate::{ate, Alignment, Trajectory};
+use nemosplat_eval::image::{psnr, ssim_3dgs};
+use nemosplat_eval::lpips::{default_weights_dir, Lpips, LpipsNet};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Args)]
+pub struct BenchmarkArgs {
+    /// Reconstructions (one sequence folder or a folder of them, matched by name).
+    #[arg(long)]
+    pub pred: PathBuf,
+    /// Ground truth (from `nemosplat synth`, with `heldout/`).
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Where benchmark.json and benchmark.md go (default: PRED).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// One metric, model and baseline, and which direction is better.
+#[derive(Clone, Debug, Serialize)]
+pub struct Pair {
+    pub model: f64,
+    pub baseline: f64,
+    pub higher_is_better: bool,
+}
+
+impl Pair {
+    fn beats(&self) -> bool {
+        if self.higher_is_better {
+            self.model > self.baseline
+        } else {
+            self.model < self.baseline
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SequenceBench {
+    pub name: String,
+    pub ate_rmse: Pair,
+    pub depth_absrel: Pair,
+    pub dynamic_iou: Pair,
+    pub novel_psnr: Pair,
+    pub novel_ssim: Pair,
+    pub novel_lpips: Pair,
+    pub restored_psnr: Pair,
+}
+
+fn trajectory(seq: &Sequence) -> Option<Trajectory> {
+    let poses = seq.poses.as_ref()?;
+    let mut t = Trajectory::default();
+    for (f, m) in seq.meta.frames.iter().zip(poses) {
+        let w = nemosplat_data::poses::invert_rigid(m);
+        t.stamps.push(f.stamp);
+        t.positions.push([w[0][3], w[1][3], w[2][3]]);
+        t.quats_wxyz.push(nemosplat_data::poses::quat_wxyz_of(&w));
+    }
+    Some(t)
+}
+
+fn f64v(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+/// Median of `gt / pred` over `valid`, the per-frame scale of a depth without metric scale.
+fn median_scale(pred: &[f32], gt: &[f32], valid: &[bool]) -> f64 {
+    let mut r: Vec<f64> = pred
+        .iter()
+        .zip(gt)
+        .zip(valid)
+        .filter(|((p, g), v)| **v && **p > 0.0 && **g > 0.0)
+        .map(|((p, g), _)| *g as f64 / *p as f64)
+        .collect();
+    if r.is_empty() {
+        return 1.0;
+    }
+    r.sort_by(f64::total_cmp);
+    r[r.len() / 2]
+}
+
+fn absrel(pred: &[f32], gt: &[f32], valid: &[bool]) -> (f64, usize) {
+    let s = median_scale(pred, gt, valid);
+    let mut sum = 0.0;
+    let mut n = 0;
+    for ((p, g), v) in pred.iter().zip(gt).zip(valid) {
+        if *v && *g > 0.0 {
+            sum += (s * *p as f64 - *g as f64).abs() / *g as f64;
+            n += 1;
+        }
+    }
+    (sum, n)
+}
+
+/// PSNR on the pixels of `mask` (all channels).
+fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+    let (mut se, mut n) = (0.0, 0usize);
+    for (p, &m) in mask.iter().enumerate() {
+        if m {
+            for c in 0..3 {
+                let d = a[3 * p + c] as f64 - b[3 * p + c] as f64;
+                se += d * d;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 || se == 0.0 {
+        return f64::INFINITY;
+    }
+    -10.0 * (se / n as f64).log10()
+}
+
+fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Result<SequenceBench> {
+    let n = gt.len();
+    if pred.len() != n {
+        bail!(
+            "{name}: {} predicted frames for {n} ground-truth frames",
+            pred.len()
+        );
+    }
+    let (w, h) = (gt.meta.width, gt.meta.height);
+    if (pred.meta.width, pred.meta.height) != (w, h) {
+        bail!("{name}: predicted frames are not {w}x{h}");
+    }
+    // Poses.
+    let tg = trajectory(gt).with_context(|| format!("{name}: ground truth without poses"))?;
+    let tp = trajectory(pred).with_context(|| format!("{name}: prediction without poses"))?;
+    let model_ate = ate(&tg, &tp, Alignment::Sim3, 0.01)?.rmse;
+    // Identity poses put every camera at one point; the best similarity maps that point to the
+    // ground-truth centroid (a zero scale), so the ATE is the trajectory's spread about it.
+    let c = tg
+        .positions
+        .iter()
+        .fold([0.0; 3], |a, p| [a[0] + p[0], a[1] + p[1], a[2] + p[2]]);
+    let m = tg.positions.len().max(1) as f64;
+    let c = c.map(|v| v / m);
+    let base_ate = (tg
+        .positions
+        .iter()
+        .map(|p| (0..3).map(|k| (p[k] - c[k]).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / m)
+        .sqrt();
+    // Per frame: depth, masks, restoration.
+    let (mut ar_m, mut ar_b, mut ar_n) = (0.0, 0.0, 0usize);
+    let (mut inter, mut union) = (0usize, 0usize);
+    let (mut j_m, mut j_b) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let water = gt
+            .mask(MaskKind::Water, i)?
+            .with_context(|| format!("{name}: no ground-truth water mask"))?;
+        let surface: Vec<bool> = water.iter().map(|w| !w).collect();
+        let gd = gt
+            .depth(i)?
+            .with_context(|| format!("{name}: no ground-truth depth"))?;
+        let pd = pred
+            .depth(i)?
+            .with_context(|| format!("{name}: no predicted depth"))?;
+        let (s, c) = absrel(&pd, &gd, &surface);
+        ar_m += s;
+        ar_n += c;
+        let (s, _) = absrel(&vec![1.0; gd.len()], &gd, &surface);
+        ar_b += s;
+        let gm = gt
+            .mask(MaskKind::Dynamic, i)?
+            .with_context(|| format!("{name}: no ground-truth dynamic mask"))?;
+        let pm = pred
+            .mask(MaskKind::Dynamic, i)?
+            .with_context(|| format!("{name}: no predicted dynamic mask"))?;
+        for (a, b) in gm.iter().zip(&pm) {
+            inter += (*a && *b) as usize;
+            union += (*a || *b) as usize;
+        }
+        let clean = gt.rgb(Layer::Clean, i)?.data;
+        j_m.push(masked_psnr(
+            &pred.rgb(Layer::Clean, i)?.data,
+            &clean,
+            &surface,
+        ));
+        j_b.push(masked_psnr(
+            &gt.rgb(Layer::Images, i)?.data,
+            &clean,
+            &surface,
+        ));
+    }
+    // The IoU of two empty masks is 1 (nothing to find, nothing found), of "none" otherwise 0.
+    let iou = if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    };
+    let base_iou = if union == 0 { 1.0 } else { 0.0 };
+    // Novel views between frames.
+    let gh = gt
+        .heldout()?
+        .with_context(|| format!("{name}: ground truth without heldout/"))?;
+    let ph = pred.heldout()?.with_context(|| {
+        format!("{name}: prediction without heldout/ (reconstruct with --novel-stamps-from GT)")
+    })?;
+    if ph.len() != gh.len() {
+        bail!(
+            "{name}: {} predicted novel views for {} held-out views",
+            ph.len(),
+            gh.len()
+        );
+    }
+    let (mut p_m, mut p_b, mut s_m, mut s_b, mut l_m, mut l_b) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..gh.len() {
+        let g = gh.rgb(Layer::Images, i)?.data;
+        let p = ph.rgb(Layer::Images, i)?.data;
+        let t = gh.meta.frames[i].stamp;
+        let near = (0..n)
+            .min_by(|&a, &b| {
+                (gt.meta.frames[a].stamp - t)
+                    .abs()
+                    .total_cmp(&(gt.meta.frames[b].stamp - t).abs())
+            })
+            .unwrap_or(0);
+        let copy = gt.rgb(Layer::Images, near)?.data;
+        let (g64, p64, c64) = (f64v(&g), f64v(&p), f64v(&copy));
+        p_m += psnr(&p64, &g64)?;
+        p_b += psnr(&c64, &g64)?;
+        s_m += ssim_3dgs(&p64, &g64, w, h)?;
+        s_b += ssim_3dgs(&c64, &g64, w, h)?;
+        l_m += lpips.distance(&p, &g, w, h)?;
+        l_b += lpips.distance(&copy, &g, w, h)?;
+    }
+    let k = gh.len().max(1) as f64;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    Ok(SequenceBench {
+        name: name.to_string(),
+        ate_rmse: Pair {
+            model: model_ate,
+            baseline: base_ate,
+            higher_is_better: false,
+        },
+        depth_absrel: Pair {
+            model: ar_m / ar_n.max(1) as f64,
+            baseline: ar_b / ar_n.max(1) as f64,
+            higher_is_better: false,
+        },
+        dynamic_iou: Pair {
+            model: iou,
+            baseline: base_iou,
+            higher_is_better: true,
+        },
+        novel_psnr: Pair {
+            model: p_m / k,
+            baseline: p_b / k,
+            higher_is_better: true,
+        },
+        novel_ssim: Pair {
+            model: s_m / k,
+            baseline: s_b / k,
+            higher_is_better: true,
+        },
+        novel_lpips: Pair {
+            model: l_m / k,
+            baseline: l_b / k,
+            higher_is_better: false,
+        },
+        restored_psnr: Pair {
+            model: mean(&j_m),
+            baseline: mean(&j_b),
+            higher_is_better: true,
+        },
+    })
+}
+
+fn pairs(s: &SequenceBench) -> [(&'static str, &Pair); 7] {
+    [
+        ("ATE RMSE, Sim(3) (vs identity poses)", &s.ate_rmse),
+        (
+            "depth AbsRel, median-scaled (vs constant depth)",
+            &s.depth_absrel,
+        ),
+        ("dynamic-mask IoU (vs no dynamic pixel)", &s.dynamic_iou),
+        (
+            "novel views PSNR dB (vs nearest input frame)",
+            &s.novel_psnr,
+        ),
+        ("novel views SSIM (vs nearest input frame)", &s.novel_ssim),
+        ("novel views LPIPS (vs nearest input frame)", &s.novel_lpips),
+        ("restored J PSNR dB (vs the raw input)", &s.restored_psnr),
+    ]
+}
+
+/// The Markdown table: one row per metric, model / baseline per sequence and the mean.
+pub fn table(rows: &[SequenceBench]) -> String {
+    let mut md = String::from("| metric |");
+    for r in rows {
+        md.push_str(&format!(" {} |", r.name));
+    }
+    md.push_str(" mean | model better |\n|---|");
+    for _ in rows {
+        md.push_str("---:|");
+    }
+    md.push_str("---:|---|\n");
+    let labels = pairs(&rows[0]).map(|p| p.0);
+    for (m, label) in labels.iter().enumerate() {
+        md.push_str(&format!("| {label} |"));
+        let (mut sm, mut sb) = (0.0, 0.0);
+        for r in rows {
+            let p = pairs(r)[m].1;
+            md.push_str(&format!(" {:.3} / {:.3} |", p.model, p.baseline));
+            sm += p.model;
+            sb += p.baseline;
+        }
+        let k = rows.len() as f64;
+        let avg = Pair {
+            model: sm / k,
+            baseline: sb / k,
+            higher_is_better: pairs(&rows[0])[m].1.higher_is_better,
+        };
+        let wins = rows.iter().filter(|r| pairs(r)[m].1.beats()).count();
+        md.push_str(&format!(
+            " {:.3} / {:.3} | {} of {} |\n",
+            avg.model,
+            avg.baseline,
+            wins,
+            rows.len()
+        ));
+    }
+    md.push_str("\nEach cell: model / baseline.\n");
+    md
+}
+
+fn sequences(dir: &Path) -> Result<Vec<PathBuf>> {
+    if Sequence::is_sequence(dir) {
+        return Ok(vec![dir.to_path_buf()]);
+    }
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("listing {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| Sequence::is_sequence(p))
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{}: no sequence (sequence.json) found", dir.display());
+    }
+    Ok(v)
+}
+
+pub fn run(a: &BenchmarkArgs) -> Result<()> {
+    let lpips = Lpips::load(LpipsNet::Alex, &default_weights_dir())
+        .context("loading LPIPS (run scripts/fetch_lpips.sh)")?;
+    let gts = sequences(&a.gt)?;
+    let single = gts.len() == 1 && Sequence::is_sequence(&a.pred);
+    let mut rows = Vec::new();
+    for g in &gts {
+        let name = g
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let p = if single {
+            a.pred.clone()
+        } else {
+            a.pred.join(&name)
+        };
+        let gt = Sequence::open(g).with_context(|| format!("reading {}", g.display()))?;
+        let pred = Sequence::open(&p).with_context(|| format!("reading {}", p.display()))?;
+        rows.push(bench_one(&pred, &gt, &lpips, &name)?);
+    }
+    let out = a.out.clone().unwrap_or_else(|| a.pred.clone());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    write_atomic(
+        &out.join("benchmark.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
+    let md = table(&rows);
+    write_atomic(&out.join("benchmark.md"), md.as_bytes())?;
+    println!("{md}");
+    Ok(())
+}
