@@ -46,6 +46,9 @@ pub struct ReconstructArgs {
     /// input frames, scored by `eval --split heldout`. Only timestamps are read.
     #[arg(long)]
     pub novel_stamps_from: Option<PathBuf>,
+    /// Ablation: `all-static` puts every Gaussian in the static scene (no disentangler).
+    #[arg(long, value_enum, default_value_t = PartitionArg::Disentangler)]
+    pub partition: PartitionArg,
     /// Stop after this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -55,6 +58,10 @@ pub struct ReconstructArgs {
     /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
     #[arg(long, default_value_t = 0.25)]
     pub voxel_sigma: f32,
+    /// Oracle mode: keep silhouette pixels out of the static scene (sharper training views,
+    /// emptier rims in novel views).
+    #[arg(long)]
+    pub no_edge_fill: bool,
     /// Gaussian size in pixels of footprint, in oracle mode.
     #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
@@ -91,6 +98,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         voxel_size: a.voxel_size,
         voxel_sigma: a.voxel_sigma,
         footprint_px: a.footprint_px,
+        pure_edges_static: !a.no_edge_fill,
         ..OracleConfig::default()
     };
     let t0 = std::time::Instant::now();
@@ -235,6 +243,10 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         cache: nemosplat_model::CachePolicy::Window { recent: a.window },
         stride: a.stride,
         max_frames: a.max_frames,
+        partition: match a.partition {
+            PartitionArg::Disentangler => network::Partition::Disentangler,
+            PartitionArg::AllStatic => network::Partition::AllStatic,
+        },
         ..NetworkConfig::default()
     };
     let bar = crate::progress::bar("frames");
@@ -268,6 +280,15 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
+}
+
+/// The static / dynamic split of network mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PartitionArg {
+    /// By the disentangler's dynamic probability.
+    Disentangler,
+    /// Every Gaussian static (the "without disentangler" ablation).
+    AllStatic,
 }
 
 /// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors` of the

@@ -38,6 +38,20 @@ pub struct NetworkConfig {
     pub max_frames: Option<usize>,
     /// Depth given to open water in the formation model, in multiples of the median depth.
     pub water_depth_rel: f32,
+    /// How Gaussians are split into the static scene and the per-frame dynamic sets.
+    #[serde(default)]
+    pub partition: Partition,
+}
+
+/// The static / dynamic split (paper, Problem Formulation), or its ablation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Partition {
+    /// By the disentangler's (fused) dynamic probability and threshold `tau`.
+    #[default]
+    Disentangler,
+    /// Ablation "without the disentangler": every non-water Gaussian is static.
+    AllStatic,
 }
 
 impl Default for NetworkConfig {
@@ -50,6 +64,7 @@ impl Default for NetworkConfig {
             stride: 1,
             max_frames: None,
             water_depth_rel: 30.0,
+            partition: Partition::Disentangler,
         }
     }
 }
@@ -159,7 +174,10 @@ pub fn reconstruct(
             let kf = k_in.map(|v| v as f32);
             let means = unproject(&out.depth, w, h, kf, &pose3, PixelCentre::Integer)?;
             let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
-            let r = roles(&out.dynamic_prob, &water, cfg.tau)?;
+            let r = match cfg.partition {
+                Partition::Disentangler => roles(&out.dynamic_prob, &water, cfg.tau)?,
+                Partition::AllStatic => roles(&vec![0.0; out.dynamic_prob.len()], &water, cfg.tau)?,
+            };
             if voxel.is_none() {
                 let mut d: Vec<f32> = out.depth.iter().zip(&water).filter(|(_, &wt)| !wt).map(|(&d, _)| d).collect();
                 d.sort_by(|a, b| a.total_cmp(b));

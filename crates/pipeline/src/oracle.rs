@@ -32,7 +32,13 @@ pub struct OracleConfig {
     /// surfaces (silhouettes): their Gaussian moves to the nearest surface around them (3x3
     /// minimum) — a thin rim on the foreground object — instead of floating between the two.
     pub edge_rel_depth: f32,
-    /// Confidence (log-weight) taken off silhouette pixels in the static fusion.
+    /// Whether silhouette pixels whose depth is that of one side join the static scene (at a
+    /// lower confidence). A trade-off: with median ground-truth depth every silhouette pixel has
+    /// one side's depth but a colour blended from both, a rim other views show (without them,
+    /// coral J 29.3 -> 30.8 dB and I_obs 37.5 -> 38.7), but without them no view fills the rim
+    /// a silhouette leaves (boulder novel views 30.2 -> 28.2 dB). On by default.
+    pub pure_edges_static: bool,
+    /// Confidence (log-weight) taken off those silhouette pixels in the static fusion.
     pub edge_conf_penalty: f32,
     /// Frames on each side whose view of a surface point is averaged into its colour (0: each
     /// pixel keeps its own restored colour).
@@ -52,6 +58,7 @@ impl Default for OracleConfig {
             tau: DEFAULT_TAU,
             edge_rel_depth: 0.03,
             guard_px: 2,
+            pure_edges_static: true,
             edge_conf_penalty: 5.0,
             consensus_window: 12,
         }
@@ -385,7 +392,8 @@ pub fn build(
         }
         // Pure silhouette pixels also join the static scene (else no view ever fills the rim a
         // silhouette leaves), at a low confidence so that clean observations win a voxel.
-        for p in (0..w * h).filter(|&p| pure[p] && !guard[p] && !water[p]) {
+        let pure_ok = |p: usize| cfg.pure_edges_static && pure[p] && !guard[p] && !water[p];
+        for p in (0..w * h).filter(|&p| pure_ok(p)) {
             pts.extend_from_slice(&means_true[3 * p..3 * p + 3]);
             feats.extend_from_slice(&raw_of(p));
             conf.push(-depth_true[p] - cfg.edge_conf_penalty);

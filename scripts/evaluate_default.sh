@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Scores a trained model (default: the shipped models/small) on 6 held-out synthetic sequences
+# (2 per preset, seeds 201 and 202, never used in training) against the baselines of
+# `nemosplat benchmark`, and the "without disentangler" ablation (every Gaussian static).
+# Usage: scripts/evaluate_default.sh [MODEL] [OUT]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MODEL=${1:-models/small/model.safetensors}
+OUT=${2:-out/eval_default}
+BIN=target/release/nemosplat
+cargo build --release -p nemosplat-cli
+mkdir -p "$OUT/gt" "$OUT/full" "$OUT/all_static"
+for preset in boulder coral deepsea; do
+  for seed in 201 202; do
+    name="${preset}_${seed}"
+    gt="$OUT/gt/$name"
+    [ -f "$gt/sequence.json" ] || "$BIN" synth --preset "$preset" --seed "$seed" --frames 48 \
+      --size 320x240 --heldout-every 4 --out "$gt" > /dev/null
+    "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --out "$OUT/full/$name" --force
+    "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --partition all-static \
+      --out "$OUT/all_static/$name" --force
+  done
+done
+echo "== full model"
+"$BIN" benchmark --pred "$OUT/full" --gt "$OUT/gt" --out "$OUT/full"
+echo "== ablation: without the disentangler (every Gaussian static)"
+"$BIN" benchmark --pred "$OUT/all_static" --gt "$OUT/gt" --out "$OUT/all_static"
