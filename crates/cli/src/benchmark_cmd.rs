@@ -12,11 +12,12 @@
 //! Depth and J are scored on ground-truth surface pixels (not open water: J is black there by
 //! definition, the raw frame shows water). Writes `benchmark.json` and `benchmark.md`.
 
+use crate::eval_cmd::trajectory;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use nemosplat_data::io::write_atomic;
 use nemosplat_data::{Layer, MaskKind, Sequence};
-use nemosplat_eval::ate::{ate, Alignment, Trajectory};
+use nemosplat_eval::ate::{ate, Alignment};
 use nemosplat_eval::image::{psnr, ssim_3dgs};
 use nemosplat_eval::lpips::{default_weights_dir, Lpips, LpipsNet};
 use serde::Serialize;
@@ -63,18 +64,6 @@ pub struct SequenceBench {
     pub novel_ssim: Pair,
     pub novel_lpips: Pair,
     pub restored_psnr: Pair,
-}
-
-fn trajectory(seq: &Sequence) -> Option<Trajectory> {
-    let poses = seq.poses.as_ref()?;
-    let mut t = Trajectory::default();
-    for (f, m) in seq.meta.frames.iter().zip(poses) {
-        let w = nemosplat_data::poses::invert_rigid(m);
-        t.stamps.push(f.stamp);
-        t.positions.push([w[0][3], w[1][3], w[2][3]]);
-        t.quats_wxyz.push(nemosplat_data::poses::quat_wxyz_of(&w));
-    }
-    Some(t)
 }
 
 fn f64v(v: &[f32]) -> Vec<f64> {

@@ -136,7 +136,8 @@ fn pair_sequences(pred: &Path, gt: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
         .collect()
 }
 
-fn trajectory(seq: &Sequence) -> Option<Trajectory> {
+/// The camera trajectory (positions and orientations of `world_from_cam`) of a sequence.
+pub(crate) fn trajectory(seq: &Sequence) -> Option<Trajectory> {
     let poses = seq.poses.as_ref()?;
     let mut t = Trajectory::default();
     for (f, m) in seq.meta.frames.iter().zip(poses) {

@@ -94,19 +94,24 @@ fn adapter(
     Ok(b)
 }
 
+/// The linear of `b` that `t` names.
+fn target_linear(b: &mut Block, t: LoraTarget) -> &mut crate::ops::Linear {
+    match t {
+        LoraTarget::Qkv => &mut b.attn.qkv,
+        LoraTarget::Proj => &mut b.attn.proj,
+        LoraTarget::Fc1 => &mut b.mlp.fc1,
+        LoraTarget::Fc2 => &mut b.mlp.fc2,
+    }
+}
+
 fn attach_block(
     b: &mut Block,
     cfg: &LoraConfig,
     rng: &mut rand_chacha::ChaCha8Rng,
     out: &mut Vec<Var>,
 ) -> Result<()> {
-    for t in &cfg.targets {
-        let l = match t {
-            LoraTarget::Qkv => &mut b.attn.qkv,
-            LoraTarget::Proj => &mut b.attn.proj,
-            LoraTarget::Fc1 => &mut b.mlp.fc1,
-            LoraTarget::Fc2 => &mut b.mlp.fc2,
-        };
+    for &t in &cfg.targets {
+        let l = target_linear(b, t);
         let bvar = adapter(l, cfg, rng)?;
         if let Some(lo) = &l.lora {
             out.push(lo.a.clone());
@@ -177,13 +182,8 @@ pub fn attach_vars(agg: &mut Aggregator, cfg: &LoraConfig, pairs: &[(Var, Var)])
     let scale = cfg.alpha / cfg.rank.max(1) as f64;
     for &i in &layers {
         for blk in [&mut agg.frame_blocks[i], &mut agg.global_blocks[i]] {
-            for t in &cfg.targets {
-                let l = match t {
-                    LoraTarget::Qkv => &mut blk.attn.qkv,
-                    LoraTarget::Proj => &mut blk.attn.proj,
-                    LoraTarget::Fc1 => &mut blk.mlp.fc1,
-                    LoraTarget::Fc2 => &mut blk.mlp.fc2,
-                };
+            for &t in &cfg.targets {
+                let l = target_linear(blk, t);
                 let (a, b) = it.next().ok_or_else(|| {
                     crate::ModelError::Invalid("fewer LoRA adapters than adapted linears".into())
                 })?;
