@@ -21,6 +21,9 @@ pub struct TrainArgs {
     /// Continue the run in OUT from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Only redraw OUT/loss_curve.png from OUT/log.jsonl (no data, no step).
+    #[arg(long)]
+    pub plot_only: bool,
     /// Stop after this many steps of this invocation (the schedule stays; resume continues).
     #[arg(long)]
     pub max_steps: Option<u64>,
@@ -35,6 +38,11 @@ pub fn read_config(path: &std::path::Path) -> Result<TrainConfig> {
 }
 
 pub fn run(a: &TrainArgs) -> Result<()> {
+    if a.plot_only {
+        loss_curve(&a.out.join("log.jsonl"), &a.out.join("loss_curve.png"))?;
+        println!("{}", a.out.join("loss_curve.png").display());
+        return Ok(());
+    }
     let cfg = read_config(&a.config)?;
     let dir = nemosplat_model::text::MiniLm::default_dir();
     let text = nemosplat_model::text::MiniLm::load(&dir).with_context(|| {

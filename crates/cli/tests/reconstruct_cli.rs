@@ -121,10 +121,19 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         "names the input"
     );
     assert!(!bad.exists(), "no output for a bad input");
-    let o = run(&["reconstruct", &s(&gt), "--out", &s(&bad)]);
+    // Without --model the shipped model is used; when it is missing, the error names it and
+    // the alternatives, and nothing is written.
+    let o = Command::new(env!("CARGO_BIN_EXE_nemosplat"))
+        .args(["reconstruct", &s(&gt), "--out", &s(&bad)])
+        .env("NEMOSPLAT_MODEL", "/no/such/model.safetensors")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--model"),
-        "no model named"
+        !o.status.success()
+            && err.contains("/no/such/model.safetensors")
+            && err.contains("--model"),
+        "a missing shipped model is named: {err}"
     );
     assert!(!bad.exists(), "no output without a model");
 }

@@ -301,11 +301,12 @@ pub type Series = (String, Vec<(f64, f64)>, [u8; 3]);
 
 /// Line plot of several series `(name, points (x, y), colour)` on a log10 y axis (losses span
 /// decades), with ticks at the powers of ten, a legend and a title. Non-positive or non-finite
-/// values are skipped.
+/// values are skipped; points further apart in x than `max_gap` are not joined.
 pub fn plot_curves(
     series: &[Series],
     title: &str,
     x_label: &str,
+    max_gap: f64,
     width: usize,
     height: usize,
 ) -> Canvas {
@@ -366,13 +367,16 @@ pub fn plot_curves(
     );
     cv.text(ml, 14, title, 2, [20, 20, 20]);
     for (k, (name, points, colour)) in series.iter().enumerate() {
-        let mut last: Option<(i64, i64)> = None;
+        // Consecutive points are joined; a gap in x wider than `max_gap` (a term absent from a
+        // training stage) leaves the curve open.
+        let mut last: Option<((i64, i64), f64)> = None;
         for p in points.iter().filter(ok) {
             let q = (tx(p.0), ty(p.1.log10()));
-            if let Some(l) = last {
-                cv.line(l, q, 0, *colour);
+            match last {
+                Some((l, lx)) if p.0 - lx <= max_gap => cv.line(l, q, 0, *colour),
+                _ => cv.dot(q.0, q.1, 0, *colour),
             }
-            last = Some(q);
+            last = Some((q, p.0));
         }
         let ly = mt + 6 + 16 * k as i64;
         cv.line((ml + pw + 14, ly + 3), (ml + pw + 34, ly + 3), 1, *colour);

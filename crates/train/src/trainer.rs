@@ -655,7 +655,7 @@ pub fn loss_curve(log: &Path, png: &Path) -> Result<()> {
             series.entry(k).or_default().push((r.step as f64, v));
         }
     }
-    let palette: [[u8; 3]; 10] = [
+    let palette: [[u8; 3]; 14] = [
         [20, 20, 20],
         [220, 70, 30],
         [30, 120, 200],
@@ -666,6 +666,10 @@ pub fn loss_curve(log: &Path, png: &Path) -> Result<()> {
         [200, 40, 120],
         [120, 120, 120],
         [100, 60, 20],
+        [120, 170, 255],
+        [160, 200, 60],
+        [255, 120, 170],
+        [60, 60, 140],
     ];
     // Total first, then the terms; a running mean of 10 steps keeps the curves readable.
     let mut names: Vec<String> = series.keys().cloned().collect();
@@ -685,7 +689,7 @@ pub fn loss_curve(log: &Path, png: &Path) -> Result<()> {
             (n.clone(), sm, palette[i % palette.len()])
         })
         .collect();
-    let cv = nemosplat_eval::plot::plot_curves(&s, "TRAINING LOSSES", "STEP", 900, 520);
+    let cv = nemosplat_eval::plot::plot_curves(&s, "TRAINING LOSSES", "STEP", 1.5, 900, 520);
     let png_bytes = nemosplat_data::io::encode_rgb8_png(&cv.rgb, cv.width, cv.height)
         .map_err(|e| TrainError::Invalid(e.to_string()))?;
     write_atomic(png, &png_bytes)
