@@ -38,7 +38,8 @@ pub struct MediaOutput {
     pub b_inf: Tensor,
 }
 
-fn softplus(x: &Tensor) -> Result<Tensor> {
+/// `log(1 + e^x)` composed from differentiable ops.
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
     // log(1 + e^x) = max(x, 0) + log(1 + e^-|x|): stable and differentiable.
     Ok((x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?)
 }

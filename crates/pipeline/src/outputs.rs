@@ -451,93 +451,37 @@ pub fn write(
     Ok(summary)
 }
 
-/// Rotation matrix to a unit quaternion `[w, x, y, z]` (Shepperd), for interpolation.
-fn quat_of(m: &Mat4) -> [f64; 4] {
-    let tr = m[0][0] + m[1][1] + m[2][2];
-    let q = if tr > 0.0 {
-        let s = 2.0 * (1.0 + tr).sqrt();
-        [
-            s / 4.0,
-            (m[2][1] - m[1][2]) / s,
-            (m[0][2] - m[2][0]) / s,
-            (m[1][0] - m[0][1]) / s,
-        ]
-    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
-        let s = 2.0 * (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt();
-        [
-            (m[2][1] - m[1][2]) / s,
-            s / 4.0,
-            (m[0][1] + m[1][0]) / s,
-            (m[0][2] + m[2][0]) / s,
-        ]
-    } else if m[1][1] > m[2][2] {
-        let s = 2.0 * (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt();
-        [
-            (m[0][2] - m[2][0]) / s,
-            (m[0][1] + m[1][0]) / s,
-            s / 4.0,
-            (m[1][2] + m[2][1]) / s,
-        ]
-    } else {
-        let s = 2.0 * (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt();
-        [
-            (m[1][0] - m[0][1]) / s,
-            (m[0][2] + m[2][0]) / s,
-            (m[1][2] + m[2][1]) / s,
-            s / 4.0,
-        ]
-    };
-    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-    q.map(|v| v / n)
-}
-
 /// The camera pose between `a` and `b` at fraction `t`: rotation by slerp, camera centre by
 /// linear interpolation (both `cam_from_world`).
 pub fn interpolate_pose(a: &Mat4, b: &Mat4, t: f64) -> Mat4 {
-    let (qa, mut qb) = (quat_of(a), quat_of(b));
+    use nemosplat_data::poses::{invert_rigid, quat_wxyz_of, rigid_from_quat};
+    let (qa, mut qb) = (quat_wxyz_of(a), quat_wxyz_of(b));
     let mut d: f64 = qa.iter().zip(&qb).map(|(x, y)| x * y).sum();
     if d < 0.0 {
         qb = qb.map(|v| -v);
         d = -d;
     }
     let q = if d > 0.9995 {
-        let q: Vec<f64> = qa.iter().zip(&qb).map(|(x, y)| x + t * (y - x)).collect();
-        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-        [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+        [0, 1, 2, 3].map(|i| qa[i] + t * (qb[i] - qa[i]))
     } else {
         let th = d.acos();
         let (sa, sb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
         [0, 1, 2, 3].map(|i| sa * qa[i] + sb * qb[i])
     };
-    let [w, x, y, z] = q;
-    let r = [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - z * w),
-            2.0 * (x * z + y * w),
-        ],
-        [
-            2.0 * (x * y + z * w),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - x * w),
-        ],
-        [
-            2.0 * (x * z - y * w),
-            2.0 * (y * z + x * w),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ];
-    // Camera centres c = -R^T t.
-    let centre = |m: &Mat4| [0, 1, 2].map(|i| -(0..3).map(|k| m[k][i] * m[k][3]).sum::<f64>());
-    let (ca, cb) = (centre(a), centre(b));
-    let c = [0, 1, 2].map(|i| ca[i] + t * (cb[i] - ca[i]));
-    let mut m = [[0.0; 4]; 4];
-    for i in 0..3 {
-        m[i][..3].copy_from_slice(&r[i]);
-        m[i][3] = -(0..3).map(|k| r[i][k] * c[k]).sum::<f64>();
+    // Camera centres (the translation of world_from_cam), interpolated linearly.
+    let (ca, cb) = (invert_rigid(a), invert_rigid(b));
+    let c = [0, 1, 2].map(|i| ca[i][3] + t * (cb[i][3] - ca[i][3]));
+    // `rigid_from_quat` normalises q; the rotation is cam_from_world's, the translation -R c.
+    match rigid_from_quat(q, [0.0; 3]) {
+        Ok(mut m) => {
+            for i in 0..3 {
+                m[i][3] = -(0..3).map(|k| m[i][k] * c[k]).sum::<f64>();
+            }
+            m
+        }
+        // Unreachable for two rotations (q has unit-order norm); keep the earlier pose.
+        Err(_) => *a,
     }
-    m[3][3] = 1.0;
-    m
 }
 
 /// Novel views at `stamps` (seconds) between the reconstructed frames, posed by interpolating
@@ -576,4 +520,36 @@ pub fn novel_views_at(rec: &Reconstruction, stamps: &[f64]) -> Vec<NovelView> {
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+#[allow(clippy::expect_used)] // tests may panic
+mod tests {
+    use super::interpolate_pose;
+    use nemosplat_data::poses::rigid_from_quat;
+
+    #[test]
+    fn interpolation_ends_at_both_poses_and_halves_the_turn() {
+        let a = rigid_from_quat([1.0, 0.0, 0.0, 0.0], [0.3, -0.2, 1.0]).expect("pose");
+        let h = std::f64::consts::FRAC_PI_4; // a turn of pi/2 about y
+        let b = rigid_from_quat([h.cos(), 0.0, h.sin(), 0.0], [1.0, 0.5, -2.0]).expect("pose");
+        for (t, want) in [(0.0, a), (1.0, b)] {
+            let m = interpolate_pose(&a, &b, t);
+            for i in 0..4 {
+                for j in 0..4 {
+                    assert!(
+                        (m[i][j] - want[i][j]).abs() < 1e-9,
+                        "t = {t}: {m:?} vs {want:?}"
+                    );
+                }
+            }
+        }
+        // Halfway: a quarter of pi about y.
+        let m = interpolate_pose(&a, &b, 0.5);
+        let angle = m[0][2].atan2(m[0][0]);
+        assert!(
+            (angle - std::f64::consts::FRAC_PI_4).abs() < 1e-9,
+            "half turn {angle}"
+        );
+    }
 }

@@ -94,30 +94,6 @@ pub struct Clip {
     pub source: String,
 }
 
-fn mat_mul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-    let mut m = [[0.0; 4]; 4];
-    for i in 0..4 {
-        for j in 0..4 {
-            m[i][j] = (0..4).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    m
-}
-
-fn rigid_inverse(m: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-    let mut r = [[0.0; 4]; 4];
-    for i in 0..3 {
-        for j in 0..3 {
-            r[i][j] = m[j][i];
-        }
-    }
-    for i in 0..3 {
-        r[i][3] = -(0..3).map(|k| r[i][k] * m[k][3]).sum::<f64>();
-    }
-    r[3][3] = 1.0;
-    r
-}
-
 impl TrainSequence {
     /// Loads every frame of `root` at the input width `target` (patch `patch`); `class_ids`
     /// maps the sequence's class names to global ids (1-based; 0 is the background).
@@ -301,11 +277,11 @@ impl TrainSequence {
         }
         // Mirroring x is conjugation by F = diag(-1, 1, 1) of every pose (a mirrored world
         // seen by mirrored cameras); with the principal point at the centre the intrinsics stay.
-        let first_inv = rigid_inverse(&self.poses[frames[0]]);
+        let first_inv = nemosplat_data::poses::invert_rigid(&self.poses[frames[0]]);
         let mut cam_from_first = Vec::with_capacity(s);
         let mut enc = Vec::with_capacity(9 * s);
         for &f in frames {
-            let mut m = mat_mul(&self.poses[f], &first_inv);
+            let mut m = nemosplat_data::poses::mul(&self.poses[f], &first_inv);
             for r in 0..3 {
                 m[r][3] /= scale as f64;
             }

@@ -175,15 +175,12 @@ impl ParamStore {
             let t = get(&k, &dims)?;
             self.frozen.insert(k, t);
         }
-        for (k, t) in &file {
-            if let Some(rest) = k.strip_prefix("lora.") {
-                let t = t.to_dtype(DType::F32)?;
-                match self.lora.get(k) {
-                    Some(v) => v.set(&t)?,
-                    None => {
-                        let _ = rest;
-                        self.lora.insert(k.clone(), Var::from_tensor(&t)?);
-                    }
+        for (k, t) in file.iter().filter(|(k, _)| k.starts_with("lora.")) {
+            let t = t.to_dtype(DType::F32)?;
+            match self.lora.get(k) {
+                Some(v) => v.set(&t)?,
+                None => {
+                    self.lora.insert(k.clone(), Var::from_tensor(&t)?);
                 }
             }
         }

@@ -306,16 +306,11 @@ fn render_terms(
         let q = q.broadcast_div(&qn)?;
         quats.push(Tensor::cat(&[q.narrow(1, 3, 1)?, q.narrow(1, 0, 3)?], 1)?);
         let sc = g.narrow(1, 1, 3)?;
-        let softplus = (sc.relu()? + (sc.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        let softplus = nemosplat_model::media_head::softplus(&sc)?;
         log_scales.push((softplus * 0.001)?.clamp(1e-7, 0.3)?.log()?);
-        opac_p.push(
-            g.narrow(1, 0, 1)?
-                .squeeze(1)?
-                .neg()?
-                .exp()?
-                .affine(1.0, 1.0)?
-                .recip()?,
-        );
+        opac_p.push(nemosplat_model::disentangler::candle_nn_sigmoid(
+            &g.narrow(1, 0, 1)?.squeeze(1)?,
+        )?);
         // Degree-0 colour: the first coefficient of each channel (SH mask 1).
         let dc: Vec<Tensor> = (0..3)
             .map(|ch| g.narrow(1, 8 + ch * k_sh, 1))
