@@ -151,9 +151,12 @@ impl Disentangler {
     }
 }
 
-/// Differentiable sigmoid composed from exp (candle's fused op lacks a backward on some paths).
+/// Differentiable sigmoid composed as `(tanh(x / 2) + 1) / 2` (candle's fused op lacks a
+/// backward on some paths). Stable for any logit: the form `1 / (1 + e^-x)` gives a NaN
+/// gradient (inf / inf) once a logit passes about -88, which a mask head trained with a large
+/// learning rate reaches.
 pub fn candle_nn_sigmoid(x: &Tensor) -> Result<Tensor> {
-    Ok((x.neg()?.exp()? + 1.0)?.recip()?)
+    Ok((((x * 0.5)?.tanh()? + 1.0)? * 0.5)?)
 }
 
 /// The water loss's boundary-proximity weight `W_bound` (paper, Promptable Dynamic

@@ -64,3 +64,26 @@ fn boundary_weight_is_largest_at_the_border_and_one_inside() {
         "decays inwards"
     );
 }
+
+#[test]
+fn the_mask_sigmoid_is_exact_and_its_gradient_finite_at_any_logit() {
+    use candle_core::{Device, Var};
+    let xs = [-300.0f32, -90.0, -20.0, -1.0, 0.0, 0.5, 20.0, 90.0, 300.0];
+    let v = Var::new(&xs[..], &Device::Cpu).unwrap();
+    let p = nemosplat_model::disentangler::candle_nn_sigmoid(v.as_tensor()).unwrap();
+    let grads = p.sum_all().unwrap().backward().unwrap();
+    let g: Vec<f32> = grads.get(v.as_tensor()).unwrap().to_vec1().unwrap();
+    let pv: Vec<f32> = p.to_vec1().unwrap();
+    for ((&x, &pi), &gi) in xs.iter().zip(&pv).zip(&g) {
+        let want = 1.0 / (1.0 + (-(x as f64)).exp());
+        assert!(
+            (pi as f64 - want).abs() < 1e-6,
+            "sigmoid({x}) = {pi}, expected {want}"
+        );
+        assert!(
+            gi.is_finite() && (gi as f64 - want * (1.0 - want)).abs() < 1e-6,
+            "d sigmoid / dx at {x} = {gi}, expected {}",
+            want * (1.0 - want)
+        );
+    }
+}

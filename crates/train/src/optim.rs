@@ -3,7 +3,7 @@
 //! learning-rate schedule (linear warm-up, cosine decay); gradient clipping by global norm.
 
 use crate::{Result, TrainError};
-use candle_core::{backprop::GradStore, Tensor, Var};
+use candle_core::{backprop::GradStore, DType, Tensor, Var};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -85,7 +85,7 @@ impl AdamW {
         let mut present = Vec::with_capacity(vars.len());
         for (k, v) in vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                let s = g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+                let s = g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
                 if !s.is_finite() {
                     return Err(TrainError::Invalid(format!(
                         "the gradient of `{k}` is not finite: the step is refused"
