@@ -40,6 +40,11 @@ pub struct LossWeights {
     pub huber_delta: f64,
     /// Weight of `L_dyn` (BCE + 0.5 Dice of the dynamic mask).
     pub dyn_mask: f64,
+    /// Upper bound of the class-balancing weight of the dynamic pixels in `L_dyn`'s BCE: each
+    /// positive pixel weighs `min(n_neg / n_pos, dyn_pos_weight_max)` (and the BCE is normalised
+    /// by the sum of weights). `1` is the paper's plain BCE. Animals cover 2-6 % of the pixels of
+    /// our sequences; without balancing the head settles on "nothing moves" (IoU 0).
+    pub dyn_pos_weight_max: f64,
     /// Weight of `L_wat` (boundary-weighted BCE + 0.5 Dice of the water mask).
     pub wat_mask: f64,
     /// Weight of `L_sem` (1 - cosine to the class text embedding).
@@ -67,6 +72,7 @@ impl Default for LossWeights {
             ssi: 0.5,
             huber_delta: 1.0,
             dyn_mask: 1.0,
+            dyn_pos_weight_max: 1.0,
             wat_mask: 1.0,
             sem: 0.5,
             phys: 1.0,
@@ -225,8 +231,26 @@ pub fn dice(p: &Tensor, y: &Tensor) -> Result<Tensor> {
 }
 
 /// `L_dyn = BCE(M_dyn, M*_dyn) + 0.5 Dice(M_dyn, M*_dyn)`. `prob, target: [S, H, W]`.
-pub fn l_dyn(prob: &Tensor, target: &Tensor) -> Result<Tensor> {
-    let b = bce_elementwise(prob, target)?.mean_all()?;
+/// `pos_weight_max` bounds the class-balancing weight of the positive pixels (see
+/// [`LossWeights::dyn_pos_weight_max`]); `1` gives the plain mean BCE.
+pub fn l_dyn(prob: &Tensor, target: &Tensor, pos_weight_max: f64) -> Result<Tensor> {
+    let bce = bce_elementwise(prob, target)?;
+    let b = if pos_weight_max > 1.0 {
+        let y = target.to_dtype(bce.dtype())?;
+        let n = y.elem_count() as f64;
+        let n_pos = y.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        // The weight is a constant of the batch (no gradient through the counts).
+        let w_pos = if n_pos > 0.0 {
+            ((n - n_pos) / n_pos).clamp(1.0, pos_weight_max)
+        } else {
+            1.0
+        };
+        let wts = y.affine(w_pos - 1.0, 1.0)?;
+        let norm = n + (w_pos - 1.0) * n_pos;
+        (bce.mul(&wts)?.sum_all()? / norm)?
+    } else {
+        bce.mean_all()?
+    };
     Ok((b + (dice(prob, target)? * 0.5)?)?)
 }
 

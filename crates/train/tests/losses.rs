@@ -111,9 +111,26 @@ fn mask_terms_by_hand() {
     let (b1, b2) = (-(0.8f64.ln()), -(0.7f64.ln()));
     let dice_v = 1.0 - 2.6 / 3.1;
     close(
-        val(&l_dyn(&p, &y).expect("l_dyn")),
+        val(&l_dyn(&p, &y, 1.0).expect("l_dyn")),
         (b1 + b2) / 2.0 + 0.5 * dice_v,
         "L_dyn",
+    );
+    // Class-balanced: four pixels, one positive (p .8) and three negatives (p .3, .1, .2).
+    // n_neg / n_pos = 3: BCE = (3 b1 + b2 + b3 + b4) / (3 + 3); with the cap 2: (2 b1 + ...) / 5.
+    // Dice: (2 * .8 + 1) / (1.4 + 1 + 1) = 2.6 / 3.4.
+    let p4 = t(&[0.8, 0.3, 0.1, 0.2], &[1, 2, 2]);
+    let y4 = t(&[1.0, 0.0, 0.0, 0.0], &[1, 2, 2]);
+    let negs = -(0.7f64.ln()) - 0.9f64.ln() - 0.8f64.ln();
+    let dice4 = 1.0 - 2.6 / 3.4;
+    close(
+        val(&l_dyn(&p4, &y4, 10.0).expect("l_dyn balanced")),
+        (3.0 * b1 + negs) / 6.0 + 0.5 * dice4,
+        "L_dyn balanced (weight n_neg / n_pos = 3)",
+    );
+    close(
+        val(&l_dyn(&p4, &y4, 2.0).expect("l_dyn capped")),
+        (2.0 * b1 + negs) / 5.0 + 0.5 * dice4,
+        "L_dyn balanced, weight capped at 2",
     );
     // W_bound (2, 1): (2 b1 + b2) / 2 + Dice / 2.
     let w = t(&[2.0, 1.0], &[1, 2]);
@@ -123,13 +140,13 @@ fn mask_terms_by_hand() {
         "L_wat",
     );
     // Perfect and saturated predictions: finite, and the perfect one is (almost) zero.
-    let perfect = l_dyn(&y, &y).expect("l_dyn");
+    let perfect = l_dyn(&y, &y, 1.0).expect("l_dyn");
     assert!(
         val(&perfect) < 1e-5,
         "a perfect mask must cost ~0, got {}",
         val(&perfect)
     );
-    let wrong = l_dyn(&t(&[0.0, 1.0], &[1, 1, 2]), &y).expect("l_dyn");
+    let wrong = l_dyn(&t(&[0.0, 1.0], &[1, 1, 2]), &y, 1.0).expect("l_dyn");
     assert!(
         val(&wrong).is_finite() && val(&wrong) > 10.0,
         "a saturated wrong mask must cost a large finite amount, got {}",
@@ -289,7 +306,7 @@ fn every_loss_gradient_matches_finite_differences_in_f64() {
         .to_dtype(DType::F64)
         .expect("f64");
     let prob = rand_tensor(&mut rng, &[2, 5, 6], 0.05, 0.95);
-    check_grad("L_dyn", &prob, &|x| l_dyn(x, &target).expect("l_dyn"));
+    check_grad("L_dyn", &prob, &|x| l_dyn(x, &target, 4.0).expect("l_dyn"));
     let wb = rand_tensor(&mut rng, &[5, 6], 1.0, 3.0);
     check_grad("L_wat", &prob, &|x| l_wat(x, &target, &wb).expect("l_wat"));
 
