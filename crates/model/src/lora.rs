@@ -53,6 +53,13 @@ pub struct LoraConfig {
     pub seed: u64,
 }
 
+impl LoraConfig {
+    /// The update's scale `alpha / r`.
+    pub fn scale(&self) -> f64 {
+        self.alpha / self.rank.max(1) as f64
+    }
+}
+
 impl Default for LoraConfig {
     /// Rank 8, alpha 16, every attention and MLP linear of every layer.
     fn default() -> Self {
@@ -89,7 +96,7 @@ fn adapter(
     l.lora = Some(Lora {
         a: a.clone(),
         b: b.clone(),
-        scale: cfg.alpha / cfg.rank as f64,
+        scale: cfg.scale(),
     });
     Ok(b)
 }
@@ -179,7 +186,7 @@ pub fn attach_vars(agg: &mut Aggregator, cfg: &LoraConfig, pairs: &[(Var, Var)])
     let depth = agg.frame_blocks.len();
     let layers: Vec<usize> = cfg.layers.clone().unwrap_or_else(|| (0..depth).collect());
     let mut it = pairs.iter();
-    let scale = cfg.alpha / cfg.rank.max(1) as f64;
+    let scale = cfg.scale();
     for &i in &layers {
         for blk in [&mut agg.frame_blocks[i], &mut agg.global_blocks[i]] {
             for &t in &cfg.targets {

@@ -18,6 +18,20 @@ use crate::{ModelError, Result};
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
+/// How the network accounts for the water.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WaterModel {
+    /// The paper's model: a media head predicts `beta_D`, `beta_B`, `B_inf`; the Gaussians
+    /// hold the water-free scene `J` and the formation model adds the water.
+    #[default]
+    Physical,
+    /// The paper's ablation "w/o media head": no media head; the water is baked into the
+    /// Gaussians' colours, which then render `I_obs` directly (the reported medium is clear
+    /// water, so the "restored" `J` is the render itself).
+    Baked,
+}
+
 /// A named configuration of the whole network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NemoSplatConfig {
@@ -27,6 +41,9 @@ pub struct NemoSplatConfig {
     pub disentangler: DisentanglerConfig,
     pub media: MediaHeadConfig,
     pub fusion: FusionConfig,
+    /// Absent in configurations written before the ablation existed: the physical model.
+    #[serde(default)]
+    pub water: WaterModel,
 }
 
 impl NemoSplatConfig {
@@ -96,6 +113,7 @@ impl NemoSplatConfig {
             disentangler: dis,
             media,
             fusion: FusionConfig::default(),
+            water: WaterModel::Physical,
         })
     }
 }
@@ -107,7 +125,8 @@ pub struct NemoSplatNet {
     pub geometry: GeometryNet,
     pub gaussian_head: GaussianHead,
     pub disentangler: Disentangler,
-    pub media_head: MediaHead,
+    /// `None` with [`WaterModel::Baked`].
+    pub media_head: Option<MediaHead>,
 }
 
 /// Everything predicted for a clip, as tensors on the autograd graph (for training).
@@ -187,7 +206,15 @@ impl NemoSplatNet {
                 &config.disentangler,
                 g.patch_size,
             )?,
-            media_head: MediaHead::load(&vb.pp("media_head"), d, &config.media, g.patch_size)?,
+            media_head: match config.water {
+                WaterModel::Physical => Some(MediaHead::load(
+                    &vb.pp("media_head"),
+                    d,
+                    &config.media,
+                    g.patch_size,
+                )?),
+                WaterModel::Baked => None,
+            },
             config: config.clone(),
         })
     }
@@ -211,10 +238,9 @@ impl NemoSplatNet {
         } else {
             None
         };
-        let media = if heads.media {
-            Some(self.media_head.forward(&geometry.tokens, start, h, w)?)
-        } else {
-            None
+        let media = match (&self.media_head, heads.media) {
+            (Some(m), true) => Some(m.forward(&geometry.tokens, start, h, w)?),
+            _ => None,
         };
         Ok(ClipOutput {
             geometry,
@@ -242,7 +268,10 @@ impl NemoSplatNet {
         let images = image.unsqueeze(0)?;
         let raw = self.gaussian_head.forward(&g.tokens, &images, start)?;
         let dis = self.disentangler.forward(&g.tokens, &images, start)?;
-        let media = self.media_head.forward(&g.tokens, start, h, w)?;
+        let media = match &self.media_head {
+            Some(m) => Some(m.forward(&g.tokens, start, h, w)?),
+            None => None,
+        };
         let p_dyn = vec1(&dis.dynamic_prob)?;
         let p_sem = match text {
             Some(t) => Some(vec1(&self.disentangler.semantic(&dis.embedding, t)?)?),
@@ -255,7 +284,14 @@ impl NemoSplatNet {
             .as_slice()
             .try_into()
             .map_err(|_| ModelError::Invalid(format!("pose encoding has {} values", pe.len())))?;
-        let b = vec1(&media.b_inf)?;
+        // Baked water: clear water (no attenuation, no backscatter), so I_obs = J.
+        let (beta_d, beta_b, b_inf) = match &media {
+            Some(m) => {
+                let b = vec1(&m.b_inf)?;
+                (vec1(&m.beta_d)?, vec1(&m.beta_b)?, [b[0], b[1], b[2]])
+            }
+            None => (vec![0.0; h * w * 3], vec![0.0; h * w * 3], [0.0; 3]),
+        };
         Ok(FrameOutput {
             height: h,
             width: w,
@@ -265,9 +301,9 @@ impl NemoSplatNet {
             dynamic_prob,
             water_prob: vec1(&dis.water_prob)?,
             raw_gaussians: vec1(&raw)?,
-            beta_d: vec1(&media.beta_d)?,
-            beta_b: vec1(&media.beta_b)?,
-            b_inf: [b[0], b[1], b[2]],
+            beta_d,
+            beta_b,
+            b_inf,
         })
     }
 }

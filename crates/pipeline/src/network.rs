@@ -13,7 +13,7 @@ use nemosplat_data::{FrameSelect, Input};
 use nemosplat_medium::Medium;
 use nemosplat_model::aggregator::CachePolicy;
 use nemosplat_model::interp::bilinear_resize;
-use nemosplat_model::nemosplat::NemoSplatNet;
+use nemosplat_model::nemosplat::{NemoSplatNet, WaterModel};
 use nemosplat_model::pose::decode;
 use nemosplat_model::preprocess::preprocess;
 use nemosplat_scene::gaussian::GaussianSet;
@@ -174,9 +174,15 @@ pub fn reconstruct(
             let kf = k_in.map(|v| v as f32);
             let means = unproject(&out.depth, w, h, kf, &pose3, PixelCentre::Integer)?;
             let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
+            // Baked water (the "w/o media head" ablation): open water is Gaussians too, since
+            // no formation model paints it.
+            let carries = match net.config.water {
+                WaterModel::Physical => water.clone(),
+                WaterModel::Baked => vec![false; water.len()],
+            };
             let r = match cfg.partition {
-                Partition::Disentangler => roles(&out.dynamic_prob, &water, cfg.tau)?,
-                Partition::AllStatic => roles(&vec![0.0; out.dynamic_prob.len()], &water, cfg.tau)?,
+                Partition::Disentangler => roles(&out.dynamic_prob, &carries, cfg.tau)?,
+                Partition::AllStatic => roles(&vec![0.0; out.dynamic_prob.len()], &carries, cfg.tau)?,
             };
             if voxel.is_none() {
                 let mut d: Vec<f32> = out.depth.iter().zip(&water).filter(|(_, &wt)| !wt).map(|(&d, _)| d).collect();
@@ -300,6 +306,7 @@ pub fn reconstruct(
         provenance: serde_json::json!({
             "mode": "network",
             "model": net.config.name,
+            "water": net.config.water,
             "input": input.path().display().to_string(),
             "config": cfg,
             "prompt": text.is_some(),

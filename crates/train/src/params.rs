@@ -186,4 +186,55 @@ impl ParamStore {
         }
         Ok(())
     }
+
+    /// Merges the adapters into the weights they adapt (trained or frozen, values only) and
+    /// drops them. `keys`: the adapted layers (`lora.<key>.{a,b}` on `<key>.weight`).
+    pub fn merge_lora(&mut self, keys: &[String], scale: f64) -> Result<()> {
+        let mut weights = BTreeMap::new();
+        for k in keys {
+            let wk = format!("{k}.weight");
+            if let Some(t) = self.trainable.get(&wk).map(|v| v.as_tensor().detach()) {
+                weights.insert(wk, t);
+            } else if let Some(t) = self.frozen.get(&wk) {
+                weights.insert(wk, t.clone());
+            }
+        }
+        merge_adapters(&mut weights, &self.lora, keys, scale)?;
+        for (wk, t) in weights {
+            match self.trainable.get(&wk) {
+                Some(v) => v.set(&t)?,
+                None => {
+                    self.frozen.insert(wk, t.detach());
+                }
+            }
+        }
+        self.lora.clear();
+        Ok(())
+    }
+}
+
+/// `W <- W + scale B A` in `tensors` for every adapted layer `key` whose adapters
+/// `lora.<key>.{a,b}` are in `lora`; an adapter on a weight `tensors` lacks is an error.
+pub fn merge_adapters(
+    tensors: &mut BTreeMap<String, Tensor>,
+    lora: &BTreeMap<String, Var>,
+    keys: &[String],
+    scale: f64,
+) -> Result<()> {
+    for k in keys {
+        let (Some(a), Some(b)) = (
+            lora.get(&format!("lora.{k}.a")),
+            lora.get(&format!("lora.{k}.b")),
+        ) else {
+            continue;
+        };
+        let wk = format!("{k}.weight");
+        let w = tensors
+            .get(&wk)
+            .ok_or_else(|| TrainError::Invalid(format!("LoRA on `{k}` but no weight `{wk}`")))?;
+        let delta = (b.as_tensor().matmul(a.as_tensor())? * scale)?;
+        let merged = (w + delta)?.detach();
+        tensors.insert(wk, merged);
+    }
+    Ok(())
 }

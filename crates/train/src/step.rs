@@ -183,7 +183,11 @@ pub fn clip_loss(
         )?;
     }
     if let Some(d) = &out.disentangler {
-        acc.add("dyn", w.dyn_mask, l_dyn(&d.dynamic_prob, &clip.dynamic)?)?;
+        acc.add(
+            "dyn",
+            w.dyn_mask,
+            l_dyn(&d.dynamic_prob, &clip.dynamic, w.dyn_pos_weight_max)?,
+        )?;
         acc.add(
             "wat",
             w.wat_mask,
@@ -259,7 +263,8 @@ fn render_terms(
         .disentangler
         .as_ref()
         .ok_or_else(|| missing("disentangler"))?;
-    let media = out.media.as_ref().ok_or_else(|| missing("media head"))?;
+    // No media head (the baked-water ablation): the render is compared with I_raw directly.
+    let media = out.media.as_ref();
     let c = raw_g.dim(2)?;
     // [S, H, W, C] raw channels, then the half grid.
     let raw = raw_g.reshape((s, c, h, wd))?.permute((0, 2, 3, 1))?;
@@ -335,8 +340,10 @@ fn render_terms(
     let bg = Tensor::zeros(3, DType::F32, &dev)?;
     // Open water lies this far (normalised units): e^{-beta * far} is 0 for any trained beta.
     let far = 100.0f64;
-    let beta_d = half(&media.beta_d)?;
-    let beta_b = half(&media.beta_b)?;
+    let betas = match media {
+        Some(m) => Some((half(&m.beta_d)?, half(&m.beta_b)?)),
+        None => None,
+    };
     let i_raw = half(&clip.i_raw)?;
     let water_gt = half(&clip.water)?;
     let mut obs = Vec::with_capacity(s);
@@ -351,13 +358,16 @@ fn render_terms(
     for i in 0..s {
         let mut ops = Vec::with_capacity(s);
         for j in 0..s {
+            // Open water carries no Gaussians where the formation model paints it (B_inf);
+            // with baked water the Gaussians must paint it themselves.
+            let not_water = match media {
+                Some(_) => p_wat.get(j)?.affine(-1.0, 1.0)?,
+                None => p_wat.get(j)?.ones_like()?,
+            };
             let keep = if i == j {
-                p_wat.get(j)?.affine(-1.0, 1.0)?
+                not_water
             } else {
-                p_dyn
-                    .get(j)?
-                    .affine(-1.0, 1.0)?
-                    .mul(&p_wat.get(j)?.affine(-1.0, 1.0)?)?
+                p_dyn.get(j)?.affine(-1.0, 1.0)?.mul(&not_water)?
             };
             ops.push(opac_p[j].mul(&keep.flatten_all()?)?);
         }
@@ -383,12 +393,6 @@ fn render_terms(
         )?;
         let j_gs = r.rgb.clamp(0.0, 1.0)?; // [hh, wh, 3]
         let d_form = (r.depth.clone() + (r.alpha.affine(-1.0, 1.0)? * far)?)?;
-        let b_inf = media.b_inf.get(i)?;
-        let bd = beta_d.get(i)?;
-        let bb = beta_b.get(i)?;
-        obs.push(nemosplat_medium::formation::form_tensor(
-            &j_gs, &d_form, &bd, &bb, &b_inf,
-        )?);
         // L_dc on surface pixels the Gaussians cover.
         let cover = r
             .alpha
@@ -397,6 +401,16 @@ fn render_terms(
             .mul(&water_gt.get(i)?.affine(-1.0, 1.0)?)?;
         let ex = r.depth.div(&r.alpha.clamp(1e-6, 1.0)?)?;
         add(&mut dc_sum, l_dc(&d_half.get(i)?, &ex, Some(&cover))?)?;
+        let (Some(m), Some((beta_d, beta_b))) = (media, &betas) else {
+            obs.push(j_gs);
+            continue;
+        };
+        let b_inf = m.b_inf.get(i)?;
+        let bd = beta_d.get(i)?;
+        let bb = beta_b.get(i)?;
+        obs.push(nemosplat_medium::formation::form_tensor(
+            &j_gs, &d_form, &bd, &bb, &b_inf,
+        )?);
         add(
             &mut j_sum,
             l_j(
@@ -421,6 +435,9 @@ fn render_terms(
             .unwrap_or_else(|| Err(TrainError::Invalid("empty clip".into())))
     };
     acc.add("dc", w.dc, per(dc_sum)?)?;
+    let Some(media) = media else {
+        return Ok(());
+    };
     acc.add("j", w.water * w.j, per(j_sum)?)?;
     // L_Binf on the far water of each frame (the ground-truth water mask's pixels).
     let mut binf = None;

@@ -7,13 +7,13 @@
 use crate::data::{draw, ClipConfig, TrainSequence};
 use crate::losses::LossWeights;
 use crate::optim::{learning_rate, AdamW, AdamWConfig};
-use crate::params::{ParamStore, Trainable};
+use crate::params::{merge_adapters, ParamStore, Trainable};
 use crate::step::{clip_loss, teacher_targets, Objective, Stage};
 use crate::{Result, TrainError};
 use candle_core::{DType, Device, Tensor, Var};
 use nemosplat_model::checkpoint::{Checkpoint, RandomInit, Source};
 use nemosplat_model::lora::{adapted_keys, attach, attach_vars, LoraConfig};
-use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
+use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet, WaterModel};
 use nemosplat_model::text::TextEncoder;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -26,6 +26,25 @@ use std::path::{Path, PathBuf};
 pub struct StagePlan {
     pub stage: Stage,
     pub steps: usize,
+    /// Peak learning rate of this stage (default: `[optim] lr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// Loss weights of this stage (default: the run's `[losses]`); a table given here replaces
+    /// the run's whole table, its missing keys taking the defaults of [`LossWeights`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub losses: Option<LossWeights>,
+}
+
+impl StagePlan {
+    /// A stage with the run's learning rate and loss weights.
+    pub fn new(stage: Stage, steps: usize) -> Self {
+        StagePlan {
+            stage,
+            steps,
+            lr: None,
+            losses: None,
+        }
+    }
 }
 
 /// Precision of the exported model.
@@ -63,6 +82,9 @@ pub struct TrainConfig {
     pub boundary_lambda: f32,
     pub boundary_sigma_frac: f32,
     pub export_dtype: ExportDtype,
+    /// `physical` (the paper) or `baked` (the "w/o media head" ablation: no media head,
+    /// `L_phys-render` compares the raw frame with the Gaussians' render itself, no water terms).
+    pub water: WaterModel,
 }
 
 impl Default for TrainConfig {
@@ -73,18 +95,9 @@ impl Default for TrainConfig {
             teacher: None,
             seed: 0,
             stages: vec![
-                StagePlan {
-                    stage: Stage::Geometry,
-                    steps: 400,
-                },
-                StagePlan {
-                    stage: Stage::Disentangler,
-                    steps: 200,
-                },
-                StagePlan {
-                    stage: Stage::Full,
-                    steps: 200,
-                },
+                StagePlan::new(Stage::Geometry, 400),
+                StagePlan::new(Stage::Disentangler, 200),
+                StagePlan::new(Stage::Full, 200),
             ],
             optim: AdamWConfig::default(),
             clips: ClipConfig::default(),
@@ -96,6 +109,7 @@ impl Default for TrainConfig {
             boundary_lambda: 2.0,
             boundary_sigma_frac: 0.1,
             export_dtype: ExportDtype::F16,
+            water: WaterModel::Physical,
         }
     }
 }
@@ -225,12 +239,13 @@ impl Trainer {
         if config.stages.is_empty() || config.stages.iter().all(|s| s.steps == 0) {
             return Err(TrainError::Invalid("the schedule has no step".into()));
         }
-        let net_config = NemoSplatConfig::preset(&config.model).ok_or_else(|| {
+        let mut net_config = NemoSplatConfig::preset(&config.model).ok_or_else(|| {
             TrainError::Invalid(format!(
                 "unknown model configuration {:?} (tiny, small, full)",
                 config.model
             ))
         })?;
+        net_config.water = config.water;
         let g = &net_config.geometry;
         let roots = find_sequences(data)?;
         // Global class ids: 1 + index in the sorted union of the sequences' class names.
@@ -400,7 +415,20 @@ impl Trainer {
                 self.store.lora.insert(format!("lora.{k}.b"), ab[1].clone());
             }
         }
-        Ok(())
+        self.settle_adapters()
+    }
+
+    /// Outside a LoRA stage the adapters of an earlier one are merged into the backbone
+    /// (`W + (alpha / r) B A`, then frozen or trained as the stage says) and dropped: a later
+    /// disentangler stage must see the adapted backbone without training the adapters, and a
+    /// later LoRA stage starts fresh ones, as the paper's stage 2 does.
+    fn settle_adapters(&mut self) -> Result<()> {
+        let uses = self.stage().is_some_and(|p| p.stage.uses_lora());
+        if uses || self.store.lora.is_empty() {
+            return Ok(());
+        }
+        let keys = adapted_keys(self.net_config.geometry.depth, &self.config.lora)?;
+        self.store.merge_lora(&keys, self.config.lora.scale())
     }
 
     /// The network of the current parameters (adapters attached in a LoRA stage).
@@ -468,7 +496,7 @@ impl Trainer {
             None => None,
         };
         let obj = Objective {
-            weights: self.config.losses,
+            weights: plan.losses.unwrap_or(self.config.losses),
             class_text: &self.class_text,
             w_bound: &self.w_bound,
             lpips: self.lpips.as_ref(),
@@ -511,7 +539,11 @@ impl Trainer {
         };
         let t0 = std::time::Instant::now();
         let (loss, grads, source) = self.loss_and_grads(&plan)?;
-        let lr = learning_rate(&self.config.optim, self.position.step_in_stage, plan.steps);
+        let optim = AdamWConfig {
+            lr: plan.lr.unwrap_or(self.config.optim.lr),
+            ..self.config.optim
+        };
+        let lr = learning_rate(&optim, self.position.step_in_stage, plan.steps);
         let vars = self.store.vars();
         let info = self.adam.step(&vars, &grads, lr)?;
         let rec = StepRecord {
@@ -579,6 +611,7 @@ impl Trainer {
         self.enter_stage()?;
         let tp = self.out.join("checkpoint.safetensors");
         self.store.load_values(&tp)?;
+        self.settle_adapters()?;
         let file = candle_core::safetensors::load(&tp, &Device::Cpu).map_err(|e| {
             TrainError::Invalid(format!("{}: cannot read safetensors: {e}", tp.display()))
         })?;
@@ -608,25 +641,8 @@ impl Trainer {
             .into_iter()
             .filter(|(k, _)| !k.starts_with("lora."))
             .collect();
-        if !self.store.lora.is_empty() {
-            let depth = self.net_config.geometry.depth;
-            let scale = self.config.lora.alpha / self.config.lora.rank as f64;
-            for k in adapted_keys(depth, &self.config.lora)? {
-                let (Some(a), Some(b)) = (
-                    self.store.lora.get(&format!("lora.{k}.a")),
-                    self.store.lora.get(&format!("lora.{k}.b")),
-                ) else {
-                    continue;
-                };
-                let wk = format!("{k}.weight");
-                let w = t.get(&wk).ok_or_else(|| {
-                    TrainError::Invalid(format!("LoRA on `{k}` but no weight `{wk}`"))
-                })?;
-                let delta = (b.as_tensor().matmul(a.as_tensor())? * scale)?;
-                let merged = (w + delta)?;
-                t.insert(wk, merged);
-            }
-        }
+        let keys = adapted_keys(self.net_config.geometry.depth, &self.config.lora)?;
+        merge_adapters(&mut t, &self.store.lora, &keys, self.config.lora.scale())?;
         let dt = match self.config.export_dtype {
             ExportDtype::F16 => DType::F16,
             ExportDtype::F32 => DType::F32,

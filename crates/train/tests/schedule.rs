@@ -46,7 +46,7 @@ fn config(stages: &[(Stage, usize)]) -> TrainConfig {
     };
     c.stages = stages
         .iter()
-        .map(|&(stage, steps)| StagePlan { stage, steps })
+        .map(|&(stage, steps)| StagePlan::new(stage, steps))
         .collect();
     c.optim.lr = 1e-3;
     c.optim.warmup = 1;
@@ -66,6 +66,17 @@ fn tensors(tr: &Trainer) -> Vec<(String, Vec<f32>)> {
         .into_iter()
         .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
         .collect()
+}
+
+fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 fn log_of(dir: &Path) -> Vec<StepRecord> {
@@ -220,4 +231,90 @@ fn each_stage_trains_exactly_its_tensors() {
     );
     // After one update the A matrices are reached too (B is no longer 0).
     tr.step().unwrap().unwrap();
+}
+
+#[test]
+fn a_later_stage_merges_the_adapters_and_trains_only_its_own() {
+    let (_, seqs) = data();
+    let enc = text();
+    let dir = tempfile::tempdir().unwrap();
+    let stages = [(Stage::Full, 2), (Stage::Disentangler, 1)];
+    let cfg = config(&stages);
+    let scale = cfg.lora.scale();
+    let mut tr = Trainer::new(cfg, seqs, dir.path(), &enc, false).unwrap();
+    run(&mut tr, 2);
+    let before = tr.store.tensors();
+    let a_key = before
+        .keys()
+        .find(|k| k.starts_with("lora.") && k.ends_with(".a"))
+        .expect("the LoRA stage has adapters")
+        .clone();
+    let layer = a_key
+        .strip_prefix("lora.")
+        .and_then(|k| k.strip_suffix(".a"))
+        .unwrap()
+        .to_string();
+    let b = &before[&format!("lora.{layer}.b")];
+    let w = &before[&format!("{layer}.weight")];
+    let expect = (w + (b.matmul(&before[&a_key]).unwrap() * scale).unwrap()).unwrap();
+
+    // Entering the disentangler stage: the adapters are merged into the backbone and dropped,
+    // so they are not trained there, and the backbone it reads is the adapted one.
+    let g = tr.probe_gradients().unwrap();
+    assert!(
+        !g.keys().any(|k| k.starts_with("lora.")),
+        "a disentangler stage after a LoRA stage must not train the adapters"
+    );
+    for (k, v) in &g {
+        if !k.starts_with("frozen:") {
+            assert!(k.starts_with("disentangler."), "the stage trains `{k}`");
+            assert!(v.is_some_and(|x| x > 0.0), "`{k}` received no gradient");
+        }
+    }
+    let after = tr.store.tensors();
+    let got = &after[&format!("{layer}.weight")];
+    let diff = max_abs_diff(got, &expect);
+    assert!(
+        diff < 1e-6,
+        "`{layer}.weight` is not W + (alpha / r) B A after the merge (max diff {diff})"
+    );
+    assert!(
+        max_abs_diff(&expect, w) > 0.0,
+        "two LoRA steps changed B, so the merge must change the weight"
+    );
+}
+
+#[test]
+fn baked_water_trains_without_a_media_head() {
+    let (_, seqs) = data();
+    let enc = text();
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&[(Stage::Full, 1)]);
+    cfg.water = nemosplat_model::nemosplat::WaterModel::Baked;
+    let mut tr = Trainer::new(cfg, seqs, dir.path(), &enc, false).unwrap();
+    assert!(
+        !tr.store
+            .tensors()
+            .keys()
+            .any(|k| k.starts_with("media_head.")),
+        "the baked-water network has no media head"
+    );
+    let g = tr.probe_gradients().unwrap();
+    assert!(
+        g.iter()
+            .any(|(k, v)| k.starts_with("gaussian_param_head.") && v.is_some_and(|x| x > 0.0)),
+        "the Gaussian head learns from the render against the raw frame"
+    );
+    let rec = tr.step().unwrap().unwrap();
+    assert!(rec.terms.contains_key("phys"), "{:?}", rec.terms);
+    for t in ["j", "b_inf", "jerlov", "tv"] {
+        assert!(
+            !rec.terms.contains_key(t),
+            "baked water has no water term `{t}`"
+        );
+    }
+    let model = dir.path().join("model.safetensors");
+    tr.export(&model).unwrap();
+    let json = std::fs::read_to_string(dir.path().join("model.json")).unwrap();
+    assert!(json.contains("\"water\": \"baked\""), "{json}");
 }
