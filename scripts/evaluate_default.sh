@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Scores a trained model (default: the shipped models/small) on 6 held-out synthetic sequences
 # (2 per preset, seeds 201 and 202, never used in training) against the baselines of
-# `nemosplat benchmark`, and the "without disentangler" ablation (every Gaussian static).
+# `nemosplat benchmark`, and the "without disentangler" ablation (every Gaussian static) on
+# the seed-201 sequences.
 # Usage: scripts/evaluate_default.sh [MODEL] [OUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,8 +18,12 @@ for preset in boulder coral deepsea; do
     [ -f "$gt/sequence.json" ] || "$BIN" synth --preset "$preset" --seed "$seed" --frames 48 \
       --size 320x240 --heldout-every 4 --out "$gt" > /dev/null
     "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --out "$OUT/full/$name" --force
-    "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --partition all-static \
-      --out "$OUT/all_static/$name" --force
+    # The ablation on the first held-out sequence of each preset (its reconstructions take
+    # as long as the model's).
+    if [ "$seed" = 201 ]; then
+      "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --partition all-static \
+        --out "$OUT/all_static/$name" --force
+    fi
   done
 done
 echo "== full model"
