@@ -25,3 +25,4 @@ for name in boulder_201 coral_201 deepsea_201; do
 done
 echo "== ablation: without the media head (water baked into the Gaussians)"
 "$BIN" benchmark --pred "$OUT/no_media" --gt "$OUT/gt" --out "$OUT/no_media"
+echo "scripts/evaluate_default.sh (run after this) puts it in the ablation table"

@@ -26,7 +26,8 @@ for preset in boulder coral deepsea; do
     fi
   done
 done
-echo "== full model"
-"$BIN" benchmark --pred "$OUT/full" --gt "$OUT/gt" --out "$OUT/full"
-echo "== ablation: without the disentangler (every Gaussian static)"
-"$BIN" benchmark --pred "$OUT/all_static" --gt "$OUT/gt" --out "$OUT/all_static"
+echo "== full model against the baselines, and the ablations"
+ablations=(--ablation "all static=$OUT/all_static")
+# The media-head ablation when scripts/ablation_no_media.sh has made it.
+[ -d "$OUT/no_media" ] && ablations+=(--ablation "no media head=$OUT/no_media")
+"$BIN" benchmark --pred "$OUT/full" --gt "$OUT/gt" --out "$OUT/full" "${ablations[@]}"

@@ -34,6 +34,10 @@ pub struct BenchmarkArgs {
     /// Where benchmark.json and benchmark.md go (default: PRED).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// An ablation's reconstructions, `LABEL=DIR` (repeatable): `ablations.md` then compares
+    /// the model's metrics with each ablation's on the sequences that both have.
+    #[arg(long = "ablation", value_name = "LABEL=DIR")]
+    pub ablations: Vec<String>,
 }
 
 /// One metric, model and baseline, and which direction is better.
@@ -348,34 +352,174 @@ fn sequences(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-pub fn run(a: &BenchmarkArgs) -> Result<()> {
-    let lpips = Lpips::load(LpipsNet::Alex, &default_weights_dir())
-        .context("loading LPIPS (run scripts/fetch_lpips.sh)")?;
-    let gts = sequences(&a.gt)?;
-    let single = gts.len() == 1 && Sequence::is_sequence(&a.pred);
-    let mut rows = Vec::new();
+/// The benchmark of every reconstruction under `pred` (a sequence, or a folder of them matched
+/// by name with the sequences under `gt`); ground truth without a reconstruction is listed.
+fn bench_dir(pred: &Path, gt: &Path, lpips: &Lpips) -> Result<(Vec<SequenceBench>, Vec<String>)> {
+    let gts = sequences(gt)?;
+    let single = gts.len() == 1 && Sequence::is_sequence(pred);
+    let (mut rows, mut missing) = (Vec::new(), Vec::new());
     for g in &gts {
         let name = g
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
         let p = if single {
-            a.pred.clone()
+            pred.to_path_buf()
         } else {
-            a.pred.join(&name)
+            pred.join(&name)
         };
+        if !single && !p.exists() {
+            missing.push(name);
+            continue;
+        }
         let gt = Sequence::open(g).with_context(|| format!("reading {}", g.display()))?;
-        let pred = Sequence::open(&p).with_context(|| format!("reading {}", p.display()))?;
-        rows.push(bench_one(&pred, &gt, &lpips, &name)?);
+        let pr = Sequence::open(&p).with_context(|| format!("reading {}", p.display()))?;
+        rows.push(bench_one(&pr, &gt, lpips, &name)?);
     }
+    if rows.is_empty() {
+        bail!(
+            "{}: no reconstruction of any sequence of {}",
+            pred.display(),
+            gt.display()
+        );
+    }
+    Ok((rows, missing))
+}
+
+/// The ablation table: the mean of each metric over the sequences both have, for the model
+/// and each ablation, and on how many sequences the model is better.
+pub fn ablation_table(
+    model: &[SequenceBench],
+    ablations: &[(String, Vec<SequenceBench>)],
+) -> String {
+    let mut md = String::from("| metric (mean) | model |");
+    for (label, rows) in ablations {
+        md.push_str(&format!(" {label} ({} seq.) | model better |", rows.len()));
+    }
+    md.push_str("\n|---|---:|");
+    for _ in ablations {
+        md.push_str("---:|---|");
+    }
+    md.push('\n');
+    let labels = pairs(&model[0]).map(|p| p.0);
+    for (m, label) in labels.iter().enumerate() {
+        let name = label.split(" (vs").next().unwrap_or(label);
+        let mean = |rows: &[&SequenceBench]| {
+            rows.iter().map(|r| pairs(r)[m].1.model).sum::<f64>() / rows.len().max(1) as f64
+        };
+        let all: Vec<&SequenceBench> = model.iter().collect();
+        md.push_str(&format!("| {name} | {:.3} |", mean(&all)));
+        for (_, rows) in ablations {
+            let (mut wins, mut n) = (0, 0);
+            for r in rows {
+                if let Some(f) = model.iter().find(|f| f.name == r.name) {
+                    let cmp = Pair {
+                        model: pairs(f)[m].1.model,
+                        baseline: pairs(r)[m].1.model,
+                        higher_is_better: pairs(f)[m].1.higher_is_better,
+                    };
+                    wins += usize::from(cmp.beats());
+                    n += 1;
+                }
+            }
+            let refs: Vec<&SequenceBench> = rows.iter().collect();
+            md.push_str(&format!(" {:.3} | {wins} of {n} |", mean(&refs)));
+        }
+        md.push('\n');
+    }
+    md.push_str("\nThe model column is the mean over all its sequences; \"model better\" compares it with the ablation sequence by sequence.\n");
+    md
+}
+
+pub fn run(a: &BenchmarkArgs) -> Result<()> {
+    let lpips = Lpips::load(LpipsNet::Alex, &default_weights_dir())
+        .context("loading LPIPS (run scripts/fetch_lpips.sh)")?;
+    // Parse every flag before the (slow) scoring.
+    let abl: Vec<(String, PathBuf)> = a
+        .ablations
+        .iter()
+        .map(|s| match s.split_once('=') {
+            Some((l, d)) if !l.is_empty() && !d.is_empty() => Ok((l.to_string(), PathBuf::from(d))),
+            _ => bail!("--ablation {s:?}: expected LABEL=DIR"),
+        })
+        .collect::<Result<_>>()?;
+    let (rows, missing) = bench_dir(&a.pred, &a.gt, &lpips)?;
     let out = a.out.clone().unwrap_or_else(|| a.pred.clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(
         &out.join("benchmark.json"),
         serde_json::to_string_pretty(&rows)?.as_bytes(),
     )?;
-    let md = table(&rows);
+    let mut md = table(&rows);
+    if !missing.is_empty() {
+        md.push_str(&format!(
+            "\nNo reconstruction of: {}.\n",
+            missing.join(", ")
+        ));
+    }
     write_atomic(&out.join("benchmark.md"), md.as_bytes())?;
     println!("{md}");
+    if !abl.is_empty() {
+        let mut ab = Vec::new();
+        for (label, dir) in abl {
+            let (r, _) = bench_dir(&dir, &a.gt, &lpips)
+                .with_context(|| format!("ablation {label} ({})", dir.display()))?;
+            ab.push((label, r));
+        }
+        let md = ablation_table(&rows, &ab);
+        write_atomic(&out.join("ablations.md"), md.as_bytes())?;
+        println!("{md}");
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    fn bench(name: &str, v: f64) -> SequenceBench {
+        let p = |higher_is_better| Pair {
+            model: v,
+            baseline: 0.5,
+            higher_is_better,
+        };
+        SequenceBench {
+            name: name.into(),
+            ate_rmse: p(false),
+            depth_absrel: p(false),
+            dynamic_iou: p(true),
+            novel_psnr: p(true),
+            novel_ssim: p(true),
+            novel_lpips: p(false),
+            restored_psnr: p(true),
+        }
+    }
+
+    #[test]
+    fn the_ablation_table_compares_on_shared_sequences_in_each_metrics_direction() {
+        let model = [bench("a", 1.0), bench("b", 3.0)];
+        // The ablation has only "a", with a lower value: better for ATE, AbsRel and LPIPS,
+        // worse for the others.
+        let md = ablation_table(&model, &[("no x".into(), vec![bench("a", 0.25)])]);
+        let row = |label: &str| {
+            md.lines()
+                .find(|l| l.starts_with(&format!("| {label} |")))
+                .unwrap_or_else(|| panic!("no row {label} in\n{md}"))
+                .to_string()
+        };
+        assert!(md.contains("no x (1 seq.)"), "{md}");
+        assert_eq!(
+            row("ATE RMSE, Sim(3)"),
+            "| ATE RMSE, Sim(3) | 2.000 | 0.250 | 0 of 1 |"
+        );
+        assert_eq!(
+            row("dynamic-mask IoU"),
+            "| dynamic-mask IoU | 2.000 | 0.250 | 1 of 1 |"
+        );
+        assert_eq!(
+            row("novel views LPIPS"),
+            "| novel views LPIPS | 2.000 | 0.250 | 0 of 1 |"
+        );
+    }
 }
