@@ -386,17 +386,21 @@ fn bench_dir(pred: &Path, gt: &Path, lpips: &Lpips) -> Result<(Vec<SequenceBench
     Ok((rows, missing))
 }
 
-/// The ablation table: the mean of each metric over the sequences both have, for the model
-/// and each ablation, and on how many sequences the model is better.
+/// The ablation table: for each ablation, the mean of each metric over the sequences it shares
+/// with the model, the model's mean over the same sequences, and on how many of them the model
+/// is better (ties, as where an ablation leaves a metric unchanged, counted apart).
 pub fn ablation_table(
     model: &[SequenceBench],
     ablations: &[(String, Vec<SequenceBench>)],
 ) -> String {
-    let mut md = String::from("| metric (mean) | model |");
+    let mut md = String::from("| metric (mean) |");
     for (label, rows) in ablations {
-        md.push_str(&format!(" {label} ({} seq.) | model better |", rows.len()));
+        md.push_str(&format!(
+            " model / {label} ({} seq.) | model better |",
+            rows.len()
+        ));
     }
-    md.push_str("\n|---|---:|");
+    md.push_str("\n|---|");
     for _ in ablations {
         md.push_str("---:|---|");
     }
@@ -404,13 +408,10 @@ pub fn ablation_table(
     let labels = pairs(&model[0]).map(|p| p.0);
     for (m, label) in labels.iter().enumerate() {
         let name = label.split(" (vs").next().unwrap_or(label);
-        let mean = |rows: &[&SequenceBench]| {
-            rows.iter().map(|r| pairs(r)[m].1.model).sum::<f64>() / rows.len().max(1) as f64
-        };
-        let all: Vec<&SequenceBench> = model.iter().collect();
-        md.push_str(&format!("| {name} | {:.3} |", mean(&all)));
+        md.push_str(&format!("| {name} |"));
         for (_, rows) in ablations {
-            let (mut wins, mut n) = (0, 0);
+            let (mut wins, mut ties, mut n) = (0, 0, 0);
+            let (mut sm, mut sa) = (0.0, 0.0);
             for r in rows {
                 if let Some(f) = model.iter().find(|f| f.name == r.name) {
                     let cmp = Pair {
@@ -419,15 +420,27 @@ pub fn ablation_table(
                         higher_is_better: pairs(f)[m].1.higher_is_better,
                     };
                     wins += usize::from(cmp.beats());
+                    ties += usize::from(cmp.model == cmp.baseline);
+                    sm += cmp.model;
+                    sa += cmp.baseline;
                     n += 1;
                 }
             }
-            let refs: Vec<&SequenceBench> = rows.iter().collect();
-            md.push_str(&format!(" {:.3} | {wins} of {n} |", mean(&refs)));
+            let k = n.max(1) as f64;
+            let tie = if ties > 0 {
+                format!(" ({ties} equal)")
+            } else {
+                String::new()
+            };
+            md.push_str(&format!(
+                " {:.3} / {:.3} | {wins} of {n}{tie} |",
+                sm / k,
+                sa / k
+            ));
         }
         md.push('\n');
     }
-    md.push_str("\nThe model column is the mean over all its sequences; \"model better\" compares it with the ablation sequence by sequence.\n");
+    md.push_str("\nEach cell: the model / the ablation, means over the sequences both have.\n");
     md
 }
 
@@ -508,18 +521,25 @@ mod tests {
                 .unwrap_or_else(|| panic!("no row {label} in\n{md}"))
                 .to_string()
         };
-        assert!(md.contains("no x (1 seq.)"), "{md}");
+        assert!(md.contains("model / no x (1 seq.)"), "{md}");
+        // Means over the shared sequence "a" only (the model's "b" is not compared).
         assert_eq!(
             row("ATE RMSE, Sim(3)"),
-            "| ATE RMSE, Sim(3) | 2.000 | 0.250 | 0 of 1 |"
+            "| ATE RMSE, Sim(3) | 1.000 / 0.250 | 0 of 1 |"
         );
         assert_eq!(
             row("dynamic-mask IoU"),
-            "| dynamic-mask IoU | 2.000 | 0.250 | 1 of 1 |"
+            "| dynamic-mask IoU | 1.000 / 0.250 | 1 of 1 |"
         );
         assert_eq!(
             row("novel views LPIPS"),
-            "| novel views LPIPS | 2.000 | 0.250 | 0 of 1 |"
+            "| novel views LPIPS | 1.000 / 0.250 | 0 of 1 |"
+        );
+        // An ablation that leaves a metric unchanged is a tie, not a loss.
+        let same = ablation_table(&model, &[("same".into(), vec![bench("a", 1.0)])]);
+        assert!(
+            same.contains("| 1.000 / 1.000 | 0 of 1 (1 equal) |"),
+            "{same}"
         );
     }
 }
