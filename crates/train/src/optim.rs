@@ -85,7 +85,11 @@ impl AdamW {
         let mut present = Vec::with_capacity(vars.len());
         for (k, v) in vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                let s = g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+                let s = g
+                    .to_dtype(DType::F64)?
+                    .sqr()?
+                    .sum_all()?
+                    .to_scalar::<f64>()?;
                 if !s.is_finite() {
                     return Err(TrainError::Invalid(format!(
                         "the gradient of `{k}` is not finite: the step is refused"
