@@ -340,8 +340,9 @@ fn render_terms(
     let bg = Tensor::zeros(3, DType::F32, &dev)?;
     // Open water lies this far (normalised units): e^{-beta * far} is 0 for any trained beta.
     let far = 100.0f64;
-    let betas = match media {
-        Some(m) => Some((half(&m.beta_d)?, half(&m.beta_b)?)),
+    // The media head's maps on the half grid, with its per-frame B_inf.
+    let water_model = match media {
+        Some(m) => Some((half(&m.beta_d)?, half(&m.beta_b)?, &m.b_inf)),
         None => None,
     };
     let i_raw = half(&clip.i_raw)?;
@@ -401,11 +402,11 @@ fn render_terms(
             .mul(&water_gt.get(i)?.affine(-1.0, 1.0)?)?;
         let ex = r.depth.div(&r.alpha.clamp(1e-6, 1.0)?)?;
         add(&mut dc_sum, l_dc(&d_half.get(i)?, &ex, Some(&cover))?)?;
-        let (Some(m), Some((beta_d, beta_b))) = (media, &betas) else {
+        let Some((beta_d, beta_b, b_inf_all)) = &water_model else {
             obs.push(j_gs);
             continue;
         };
-        let b_inf = m.b_inf.get(i)?;
+        let b_inf = b_inf_all.get(i)?;
         let bd = beta_d.get(i)?;
         let bb = beta_b.get(i)?;
         obs.push(nemosplat_medium::formation::form_tensor(
