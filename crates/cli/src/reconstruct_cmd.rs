@@ -65,6 +65,10 @@ pub struct ReconstructArgs {
     /// Gaussian size in pixels of footprint, in oracle mode.
     #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
+    /// Oracle mode: steps of the colour fit (the colours that minimise the rendering loss for
+    /// the oracle's geometry); 0 keeps each Gaussian's own pixel colour.
+    #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().iterations)]
+    pub colour_fit_steps: usize,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -99,6 +103,10 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         voxel_sigma: a.voxel_sigma,
         footprint_px: a.footprint_px,
         pure_edges_static: !a.no_edge_fill,
+        colour_fit: (a.colour_fit_steps > 0).then(|| nemosplat_scene::fit::FitConfig {
+            iterations: a.colour_fit_steps,
+            ..Default::default()
+        }),
         ..OracleConfig::default()
     };
     let t0 = std::time::Instant::now();

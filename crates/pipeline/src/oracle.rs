@@ -3,11 +3,15 @@
 //! Per pixel, the Gaussian's colour is the *restored* radiance
 //! `J = (I - B_inf (1 - e^{-beta_B D})) / max(e^{-beta_D D}, t_min)` of the recorded frame, its
 //! position the unprojected depth (pixel centres), its size the pixel footprint, so the raw
-//! channels go through the same voxel fusion and activation as the network's.
+//! channels go through the same voxel fusion and activation as the network's. Then, by default,
+//! the colours are refitted to the recorded frames for that geometry (`nemosplat_scene::fit`,
+//! the optimum of the rendering loss a trained Gaussian head approaches): own-pixel colours
+//! re-render blurred, since every splat covers its neighbours' pixels too.
 
 use crate::{PipelineError, Result};
 use nemosplat_data::{Layer, MaskKind, Sequence};
 use nemosplat_medium::{restore, DEFAULT_T_MIN};
+use nemosplat_scene::fit::{fit_colours, FitConfig, FitReport, FitTarget};
 use nemosplat_scene::gaussian::{raw_channels, GaussianSet};
 use nemosplat_scene::partition::{roles, select, PixelRole, DEFAULT_TAU};
 use nemosplat_scene::scene4d::{Scene4D, SceneFrame};
@@ -46,6 +50,15 @@ pub struct OracleConfig {
     /// Pixels within this many pixels of a dynamic one go to the frame's dynamic set, not the
     /// static scene (they mix the moving object into the background).
     pub guard_px: usize,
+    /// The colours that minimise the rendering loss over the recorded frames for the oracle's
+    /// geometry (`nemosplat_scene::fit`), the appearance a trained head converges to; `None`
+    /// keeps each Gaussian's own pixel colour (a blurred re-rendering).
+    #[serde(default)]
+    pub colour_fit: Option<FitConfig>,
+    /// Fraction of its depth by which a frame's own (dynamic-set) Gaussian moves towards the
+    /// camera (see `build`).
+    #[serde(default)]
+    pub frame_pull: f32,
 }
 
 impl Default for OracleConfig {
@@ -61,6 +74,8 @@ impl Default for OracleConfig {
             pure_edges_static: true,
             edge_conf_penalty: 5.0,
             consensus_window: 12,
+            colour_fit: Some(FitConfig::default()),
+            frame_pull: 0.02,
         }
     }
 }
@@ -174,6 +189,8 @@ pub fn dilate(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
 
 /// One ground-truth frame as the oracle uses it, loaded once.
 struct OracleFrame {
+    /// The recorded frame `[H, W, 3]`.
+    obs: Vec<f32>,
     /// Restored colours `[H, W, 3]` (replaced by the consensus when enabled).
     j: Vec<f32>,
     depth: Vec<f32>,
@@ -227,6 +244,7 @@ fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
     let pose = camera.cam_from_world;
     Ok(OracleFrame {
         j: restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
+        obs: obs.data,
         depth,
         dyn_mask,
         water,
@@ -308,11 +326,11 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
 
 /// The oracle scene of the frames of `gt` (recorded frames from `gt/images`).
 /// Also returns each frame's ground-truth maps (depth, dynamic mask, water, medium), the
-/// oracle's "predictions".
+/// oracle's "predictions", and the colour fit's residuals when it ran.
 pub fn build(
     gt: &Sequence,
     cfg: &OracleConfig,
-) -> Result<(Scene4D, Vec<crate::outputs::FrameMaps>)> {
+) -> Result<(Scene4D, Vec<crate::outputs::FrameMaps>, Option<FitReport>)> {
     let (w, h) = (gt.meta.width, gt.meta.height);
     let water_depth = gt
         .meta
@@ -325,6 +343,7 @@ pub fn build(
     let mut dynamic = Vec::with_capacity(gt.len());
     let mut frames = Vec::with_capacity(gt.len());
     let mut truth = Vec::with_capacity(gt.len());
+    let mut observed = Vec::with_capacity(gt.len());
     let mut loaded = (0..gt.len())
         .map(|i| load_frame(gt, i))
         .collect::<Result<Vec<_>>>()?;
@@ -336,6 +355,7 @@ pub fn build(
     }
     for (i, fr) in loaded.into_iter().enumerate() {
         let OracleFrame {
+            obs,
             j,
             depth,
             dyn_mask,
@@ -349,6 +369,7 @@ pub fn build(
         } = fr;
         // Restoration above used the true depth; the Gaussians of silhouette pixels move to
         // the foreground surface.
+        observed.push(obs);
         let edges = depth_edges(&depth, w, h, cfg.edge_rel_depth);
         // Edge pixels whose depth is that of one side (not a blend between the two) are pure
         // samples of a surface: they may join the static scene at their own depth.
@@ -399,6 +420,12 @@ pub fn build(
             conf.push(-depth_true[p] - cfg.edge_conf_penalty);
         }
         let dp = select(&r, PixelRole::Dynamic);
+        // The frame's own Gaussians move along their rays towards the camera by a fraction of
+        // their depth: they keep their pixel in this frame (the only one that renders them)
+        // and win the depth order against static Gaussians of other frames on the same surface,
+        // so the frame's own observation of a silhouette is what it shows.
+        let pulled: Vec<f32> = depth.iter().map(|&d| d * (1.0 - cfg.frame_pull)).collect();
+        let means = unproject(&pulled, w, h, kf, &pose3, PixelCentre::Centre)?;
         let mut dm = Vec::with_capacity(3 * dp.len());
         let mut draw = Vec::with_capacity(c * dp.len());
         for &p in &dp {
@@ -429,15 +456,28 @@ pub fn build(
         // Activated from the averaged raw channels, as AnySplat activates its fused logits.
         GaussianSet::activate(&vx.means, &vx.feats, 0, 0.0)?
     };
-    Ok((
-        Scene4D {
-            static_set,
-            dynamic,
-            frames,
-            water_depth,
-        },
-        truth,
-    ))
+    let mut scene = Scene4D {
+        static_set,
+        dynamic,
+        frames,
+        water_depth,
+    };
+    let fit = match &cfg.colour_fit {
+        Some(fc) => {
+            let targets: Vec<FitTarget<'_>> = observed
+                .iter()
+                .zip(&truth)
+                .map(|(obs, t)| FitTarget {
+                    observed: obs,
+                    depth: &t.depth,
+                    medium: &t.medium,
+                })
+                .collect();
+            Some(fit_colours(&mut scene, &targets, fc)?)
+        }
+        None => None,
+    };
+    Ok((scene, truth, fit))
 }
 
 /// The whole oracle reconstruction of `gt`: the scene, the per-frame "predictions" (the ground
@@ -445,7 +485,7 @@ pub fn build(
 pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::Reconstruction> {
     use crate::outputs::{FramePrediction, MapsStore, NovelView, Reconstruction};
     let t0 = std::time::Instant::now();
-    let (scene, truth) = build(gt, cfg)?;
+    let (scene, truth, fit) = build(gt, cfg)?;
     let build_s = t0.elapsed().as_secs_f64();
     let poses = gt
         .poses
@@ -487,9 +527,13 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
             "mode": "oracle",
             "ground_truth": gt.root.display().to_string(),
             "config": cfg,
+            "colour_fit_rms": fit.map(|f| f.rms),
             "version": env!("CARGO_PKG_VERSION"),
         }),
-        timings: vec![("scene (unproject, partition, fusion)".into(), build_s)],
+        timings: vec![(
+            "scene (unproject, partition, fusion, colour fit)".into(),
+            build_s,
+        )],
         spill: None,
     })
 }

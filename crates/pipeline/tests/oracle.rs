@@ -38,8 +38,52 @@ fn single_frame_reproduces_the_recording() {
     let s = score(&Sequence::open(&out).unwrap(), &gt).unwrap();
     eprintln!("{s:?}");
     assert!(s.observed_psnr >= 35.0, "I_obs {:.2} dB", s.observed_psnr);
-    // Measured 32.1 dB here (36.0 dB at 320x240); a broken unprojection or partition gives ~20.
-    assert!(s.clean_psnr >= 31.0, "J {:.2} dB", s.clean_psnr);
+    // Measured 48.3 dB here with the colour fit (32.1 dB with own-pixel colours); a broken
+    // unprojection or partition gives ~20.
+    assert!(s.clean_psnr >= 42.0, "J {:.2} dB", s.clean_psnr);
+}
+
+#[test]
+fn colour_fit_sharpens_a_multi_frame_scene() {
+    let tmp = tempfile::tempdir().unwrap();
+    let gt = synth(&tmp.path().join("gt"), 6);
+    let mut scores = Vec::new();
+    for (name, fit) in [
+        ("own-pixel", None),
+        ("fitted", OracleConfig::default().colour_fit),
+    ] {
+        let rec = reconstruct(
+            &gt,
+            &OracleConfig {
+                colour_fit: fit,
+                ..OracleConfig::default()
+            },
+        )
+        .unwrap();
+        let out = tmp.path().join(name);
+        write(&rec, &out, Overwrite::Refuse, |_, _| {}).unwrap();
+        let s = score(&Sequence::open(&out).unwrap(), &gt).unwrap();
+        eprintln!("{name}: {s:?}");
+        scores.push(s);
+    }
+    let (a, b) = (&scores[0], &scores[1]);
+    assert!(
+        b.clean_psnr >= a.clean_psnr + 6.0,
+        "J {:.2} dB fitted vs {:.2} dB own-pixel",
+        b.clean_psnr,
+        a.clean_psnr
+    );
+    assert!(
+        b.observed_psnr >= a.observed_psnr,
+        "I_obs {:.2} dB fitted vs {:.2} dB own-pixel",
+        b.observed_psnr,
+        a.observed_psnr
+    );
+    let (na, nb) = (a.static_novel_psnr.unwrap(), b.static_novel_psnr.unwrap());
+    assert!(
+        nb >= na - 0.5,
+        "static novel views {nb:.2} dB fitted vs {na:.2} dB own-pixel"
+    );
 }
 
 #[test]

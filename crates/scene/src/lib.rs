@@ -2,12 +2,14 @@
 //! Formulation — per-pixel Gaussians unprojected from depth and pose ([`unproject`]), activated
 //! as AnySplat's `UnifiedGaussianAdapter` ([`gaussian`]), split by the dynamic mask into one
 //! static set and per-frame dynamic sets ([`partition`]), the static set fused across frames
-//! by voxels ([`voxel`], AnySplat's `voxelizaton_with_fusion`), and the 4D scene that renders any
-//! frame or novel pose with or without water ([`scene4d`]). Plain Rust over `f32` slices; the
+//! by voxels ([`voxel`], AnySplat's `voxelizaton_with_fusion`), the 4D scene that renders any
+//! frame or novel pose with or without water ([`scene4d`]), and the colours that minimise the
+//! rendering loss for fixed geometry ([`fit`], the oracle's appearance). Plain Rust over `f32` slices; the
 //! numbers follow `shared/fixtures/anysplat/README.md`.
 //!
 //! What it does not do: predict anything (that is `nemosplat-model`), or train.
 
+pub mod fit;
 pub mod gaussian;
 pub mod partition;
 pub mod scene4d;

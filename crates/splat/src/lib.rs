@@ -28,5 +28,6 @@ pub use camera::{Camera, CameraFile};
 pub use error::{Result, SplatError};
 pub use gaussians::{num_sh_coeffs, Gaussians};
 pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
+pub use raster::CompositeWeights;
 pub use real::{Mat3, Mat4, Real};
 pub use render::{render, render_backward, Cotangents, Gradients, Render, RenderSettings};

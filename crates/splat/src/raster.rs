@@ -569,6 +569,105 @@ pub(crate) fn rasterize_forward<T: Real>(
     res
 }
 
+/// Per pixel, the Gaussians composited into it and their weights `alpha_i T_i`, front to back:
+/// `pixel p` owns entries `offsets[p]..offsets[p + 1]` of `ids` (Gaussian indices) and `weights`.
+/// The rendered colour is `sum w_i c_i` over them (plus `T_final` times the background).
+#[derive(Clone, Debug, Default)]
+pub struct CompositeWeights<T> {
+    /// `[H * W + 1]`.
+    pub offsets: Vec<usize>,
+    pub ids: Vec<u32>,
+    pub weights: Vec<T>,
+}
+
+/// The compositing weights of every pixel: the forward pass's exact decisions (same sigma,
+/// exp, skip test, alpha clamp and transmittance stop, in the same order), written out instead
+/// of accumulated. Scalar per pixel; it exists for solvers that need the linear map from colours
+/// to pixels for fixed geometry (the oracle's colour fit), not for rendering.
+pub(crate) fn composite_weights<T: Real>(
+    bins: &TileBins<T>,
+    width: usize,
+    height: usize,
+) -> CompositeWeights<T> {
+    let ts = bins.tile_size;
+    let amax = T::c(ALPHA_MAX);
+    let thr = T::c(ALPHA_THRESHOLD);
+    let t_stop = T::c(T_STOP);
+    let half = T::c(0.5);
+    // Per tile row: the lists of its band's pixels (row-major within the band).
+    let bands: Vec<Vec<Vec<(u32, T)>>> = (0..bins.tiles_y)
+        .into_par_iter()
+        .map_init(RowLists::new, |lists, ty| {
+            lists.build(bins, ty);
+            let y0 = ty * ts;
+            let y1 = (y0 + ts).min(height);
+            let mut band: Vec<Vec<(u32, T)>> = vec![Vec::new(); (y1 - y0) * width];
+            for tx in 0..bins.tiles_x {
+                let (x0, x1, _, _) =
+                    tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
+                let tw = x1 - x0;
+                let mut t = vec![T::one(); tw * (y1 - y0)];
+                let mut done = vec![false; tw * (y1 - y0)];
+                let mut n_done = 0usize;
+                for (s, &vi) in lists.splats[tx].iter().zip(&lists.ids[tx]) {
+                    let gid = bins.gauss_of[vi as usize];
+                    let (sx0, sx1) = (
+                        (s.x0.max(0) as usize).max(x0),
+                        ((s.x1 + 1).max(0) as usize).min(x1),
+                    );
+                    let (sy0, sy1) = (
+                        (s.y0.max(0) as usize).max(y0),
+                        ((s.y1 + 1).max(0) as usize).min(y1),
+                    );
+                    for py in sy0..sy1 {
+                        let dy = s.my - (T::c(py as f64) + half);
+                        let cdd = s.c * dy * dy;
+                        for px in sx0..sx1 {
+                            let l = (py - y0) * tw + (px - x0);
+                            if done[l] {
+                                continue;
+                            }
+                            let dx = s.mx - (T::c(px as f64) + half);
+                            let sg = sigma_of(s, dx, dy, cdd);
+                            let raw = s.opac * vis_of(sg);
+                            let alpha = if raw > amax { amax } else { raw };
+                            if !((sg >= T::zero()) & (sg <= s.sigma_cut) & (alpha >= thr)) {
+                                continue;
+                            }
+                            let next_t = t[l] * (T::one() - alpha);
+                            if next_t <= t_stop {
+                                done[l] = true;
+                                n_done += 1;
+                                continue;
+                            }
+                            band[(py - y0) * width + px].push((gid, alpha * t[l]));
+                            t[l] = next_t;
+                        }
+                    }
+                    if n_done == t.len() {
+                        break;
+                    }
+                }
+            }
+            band
+        })
+        .collect();
+    let mut out = CompositeWeights {
+        offsets: Vec::with_capacity(width * height + 1),
+        ids: Vec::new(),
+        weights: Vec::new(),
+    };
+    out.offsets.push(0);
+    for list in bands.into_iter().flatten() {
+        for (g, w) in list {
+            out.ids.push(g);
+            out.weights.push(w);
+        }
+        out.offsets.push(out.ids.len());
+    }
+    out
+}
+
 /// Gradient with respect to a packed splat's screen-space quantities, one per tile intersection.
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct SplatGrad<T> {

@@ -177,6 +177,15 @@ pub fn render<T: Real>(
     })
 }
 
+impl<T: Real> Render<T> {
+    /// Per pixel, the Gaussians this rendering composited and their weights `alpha_i T_i`
+    /// (see [`crate::raster::CompositeWeights`]): for fixed geometry the rendered colour is
+    /// linear in the Gaussians' colours through these.
+    pub fn composite_weights(&self) -> crate::raster::CompositeWeights<T> {
+        crate::raster::composite_weights(&self.bins, self.width, self.height)
+    }
+}
+
 /// Cotangents (d loss / d output) of the rendered images; `None` means zero.
 #[derive(Clone, Debug, Default)]
 pub struct Cotangents<'a, T> {

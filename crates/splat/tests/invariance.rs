@@ -273,6 +273,91 @@ fn tile_rasterizer_matches_the_reference() {
 }
 
 #[test]
+fn composite_weights_reproduce_the_render() {
+    for (seed, degree, mode) in [
+        (31, 0, RasterizeMode::Classic),
+        (32, 2, RasterizeMode::Antialiased),
+    ] {
+        let mut g = random_scene::<f32>(seed, 1500, degree);
+        for v in g.opacity_logits.iter_mut() {
+            *v += 2.0;
+        }
+        let cam = tilted_camera::<f32>(80, 60);
+        let s = settings(mode);
+        let r = render(&g, &cam, &s).expect("render");
+        let cw = r.composite_weights();
+        let n = cam.width * cam.height;
+        assert_eq!(cw.offsets.len(), n + 1, "seed {seed}: offsets");
+        let tf = r.transmittance();
+        for p in 0..n {
+            let (a, b) = (cw.offsets[p], cw.offsets[p + 1]);
+            assert_eq!(
+                (b - a) as u32,
+                r.n_contrib[p],
+                "seed {seed}: pixel {p} contributors"
+            );
+            let mut rgb = [0f32; 3];
+            let mut alpha = 0f32;
+            for k in a..b {
+                let col = r.projected[cw.ids[k] as usize].color;
+                for c in 0..3 {
+                    rgb[c] += cw.weights[k] * col[c];
+                }
+                alpha += cw.weights[k];
+            }
+            for c in 0..3 {
+                let want = r.rgb[3 * p + c];
+                let got = rgb[c] + tf[p] * s.background[c];
+                assert!(
+                    (got - want).abs() <= 1e-5,
+                    "seed {seed}: pixel {p} channel {c}: {got} from the weights vs {want}"
+                );
+            }
+            assert!(
+                (alpha - r.alpha[p]).abs() <= 1e-5,
+                "seed {seed}: pixel {p} alpha {alpha} vs {}",
+                r.alpha[p]
+            );
+        }
+        // The weights are the transpose the backward pass applies to the colour cotangent:
+        // d/d(sh_0) = SH_C0 * sum_p cot_p w_p (degree 0, where colour = SH_C0 sh_0 + 0.5 > 0).
+        if degree == 0 {
+            let cot = cotangents(9, 3 * n);
+            let gr = render_backward(
+                &g,
+                &cam,
+                &s,
+                &r,
+                &Cotangents {
+                    rgb: Some(&cot),
+                    ..Default::default()
+                },
+            )
+            .expect("backward");
+            let mut want = vec![0f64; 3 * g.len()];
+            for p in 0..n {
+                for k in cw.offsets[p]..cw.offsets[p + 1] {
+                    let gi = cw.ids[k] as usize;
+                    for c in 0..3 {
+                        if r.projected[gi].color[c] > 0.0 {
+                            want[3 * gi + c] += f64::from(cw.weights[k] * cot[3 * p + c])
+                                * nemosplat_splat::sh::SH_C0;
+                        }
+                    }
+                }
+            }
+            let m = want.iter().fold(0f64, |a, v| a.max(v.abs()));
+            for (i, (&x, &y)) in gr.sh.iter().zip(&want).enumerate() {
+                assert!(
+                    (f64::from(x) - y).abs() <= 1e-4 * m,
+                    "seed {seed}: sh grad {i}: backward {x} vs weights {y}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
 fn bad_inputs_are_errors_not_panics() {
     let cam = Camera::looking_forward(16, 16, 10.0f32);
     let s = settings(RasterizeMode::Classic);
