@@ -6,6 +6,7 @@ mod alloc;
 mod bench;
 mod bench_model;
 mod benchmark_cmd;
+mod calibrate_cmd;
 mod convert_cmd;
 mod demo_cmd;
 mod eval_cmd;
@@ -55,6 +56,8 @@ enum Command {
     Benchmark(benchmark_cmd::BenchmarkArgs),
     /// Train the network (staged schedule, checkpoints, exact resume, loss log and curve).
     Train(train_cmd::TrainArgs),
+    /// Choose the dynamic-mask threshold tau on validation reconstructions (calibration.md).
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -93,5 +96,6 @@ fn run() -> Result<()> {
         Command::Train(t) => train_cmd::run(t),
         Command::Benchmark(b) => benchmark_cmd::run(b),
         Command::Demo(d) => demo_cmd::run(d),
+        Command::Calibrate(c) => calibrate_cmd::run(c),
     }
 }

@@ -49,6 +49,10 @@ pub struct ReconstructArgs {
     /// Ablation: `all-static` puts every Gaussian in the static scene (no disentangler).
     #[arg(long, value_enum, default_value_t = PartitionArg::Disentangler)]
     pub partition: PartitionArg,
+    /// Dynamic-mask threshold on the fused probability (default: the model's `fusion.tau`,
+    /// 0.5 unless calibrated).
+    #[arg(long)]
+    pub tau: Option<f32>,
     /// Stop after this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -255,6 +259,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
             PartitionArg::Disentangler => network::Partition::Disentangler,
             PartitionArg::AllStatic => network::Partition::AllStatic,
         },
+        tau: a.tau.unwrap_or(cfg.fusion.tau),
         ..NetworkConfig::default()
     };
     let bar = crate::progress::bar("frames");

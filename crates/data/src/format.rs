@@ -76,6 +76,8 @@ impl MaskKind {
 pub const CLASS_DIR: &str = "masks/class";
 /// Folder of the soft dynamic masks: the alpha dynamic objects contribute, `round(255 a)`.
 pub const DYNAMIC_ALPHA_DIR: &str = "masks/dynamic_alpha";
+/// A prediction's dynamic probability (before the threshold that gives `masks/dynamic`).
+pub const DYNAMIC_PROB_DIR: &str = "masks/dynamic_prob";
 /// Folder of the depth maps (`NAME.png` 16-bit and `NAME.safetensors` float32).
 pub const DEPTH_DIR: &str = "depth";
 /// Folder of optional per-pixel media (`NAME.safetensors`: `beta_d`, `beta_b` `[H, W, 3]`,
@@ -396,6 +398,19 @@ impl Sequence {
         Ok(Some(m.data.iter().map(|&v| v as f32 / 255.0).collect()))
     }
 
+    /// A prediction's dynamic probability for frame `i` (`[H, W]` in [0, 1], 8-bit steps);
+    /// `None` when absent.
+    pub fn dynamic_prob(&self, i: usize) -> Result<Option<Vec<f32>>> {
+        self.check_index(i)?;
+        if !self.root.join(DYNAMIC_PROB_DIR).is_dir() {
+            return Ok(None);
+        }
+        let p = self.file(DYNAMIC_PROB_DIR, i, "png");
+        let m = io::read_gray_png(&p)?;
+        self.check_size(&p, m.width, m.height)?;
+        Ok(Some(m.data.iter().map(|&v| v as f32 / 255.0).collect()))
+    }
+
     /// Class-index map of frame `i` (`[H, W]`); `None` when absent.
     pub fn class_map(&self, i: usize) -> Result<Option<Vec<u8>>> {
         self.check_index(i)?;
@@ -663,6 +678,13 @@ impl SequenceWriter {
         let (w, h) = self.size();
         let v: Vec<u8> = alpha.iter().map(|&a| io::quantize_u8(a)).collect();
         io::write_gray_png(&self.path(DYNAMIC_ALPHA_DIR, name, "png"), &v, w, h)
+    }
+
+    /// Writes a predicted dynamic probability `[H, W]` in [0, 1] (8 bits, `round(255 p)`).
+    pub fn write_dynamic_prob(&self, name: &str, prob: &[f32]) -> Result<()> {
+        let (w, h) = self.size();
+        let v: Vec<u8> = prob.iter().map(|&a| io::quantize_u8(a)).collect();
+        io::write_gray_png(&self.path(DYNAMIC_PROB_DIR, name, "png"), &v, w, h)
     }
 
     /// Writes a per-pixel medium.

@@ -34,6 +34,15 @@ pub struct FusionConfig {
     pub gamma: f32,
     /// Semantic threshold: cosine 0 (unrelated) maps to P_sem = 0.5, the neutral point.
     pub tau_s: f32,
+    /// The mask threshold `tau` on `P_final` (a pixel is dynamic at `P_final >= tau`): 0.5, the
+    /// Bayes threshold of a calibrated probability, unless a trained model's `model.json`
+    /// carries one chosen on validation sequences (its model card says which).
+    #[serde(default = "default_tau")]
+    pub tau: f32,
+}
+
+fn default_tau() -> f32 {
+    0.5
 }
 
 impl Default for FusionConfig {
@@ -41,6 +50,7 @@ impl Default for FusionConfig {
         FusionConfig {
             gamma: 4.0,
             tau_s: 0.5,
+            tau: default_tau(),
         }
     }
 }

@@ -262,6 +262,7 @@ pub fn write(
         }
         let dm: Vec<bool> = m.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
         writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
+        writer.write_dynamic_prob(&name, &m.dynamic_prob)?;
         writer.write_mask(MaskKind::Water, &name, &m.water)?;
         writer.write_medium(&name, &m.medium)?;
         let mean3 = |v: &[f32]| {
@@ -401,6 +402,7 @@ pub fn write(
         "static/",
         "depth/",
         "masks/dynamic/",
+        "masks/dynamic_prob/",
         "masks/water/",
         "medium/",
         "poses/tum.txt",
