@@ -5,7 +5,7 @@
 # Usage: scripts/calibrate_tau.sh [MODEL] [OUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MODEL=${1:-models/small/model.safetensors}
+MODEL=${1:-models/small/model.safetensors.gz}
 OUT=${2:-out/calibrate_small}
 BIN=target/release/nemosplat
 cargo build --release -p nemosplat-cli
@@ -18,4 +18,4 @@ for preset in boulder coral deepsea; do
   # At tau 0.5 whatever the model holds, so that a rerun calibrates the same predictions.
   "$BIN" reconstruct "$gt" --model "$MODEL" --tau 0.5 --out "$OUT/pred/$name" --force
 done
-"$BIN" calibrate --pred "$OUT/pred" --gt out/val_gt --out "$OUT" --set-model "${MODEL%.safetensors}.json"
+"$BIN" calibrate --pred "$OUT/pred" --gt out/val_gt --out "$OUT" --set-model "$(dirname "$MODEL")/$(basename "${MODEL%.gz}" .safetensors).json"

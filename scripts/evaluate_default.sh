@@ -6,7 +6,7 @@
 # Usage: scripts/evaluate_default.sh [MODEL] [OUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MODEL=${1:-models/small/model.safetensors}
+MODEL=${1:-models/small/model.safetensors.gz}
 OUT=${2:-out/eval_default}
 BIN=target/release/nemosplat
 cargo build --release -p nemosplat-cli

@@ -23,8 +23,9 @@ resume=()
 /usr/bin/time -v "$BIN" train --config configs/small.toml --data "$DATA" --out "$RUN" "${resume[@]}" \
   2> >(tee "$RUN.time.txt" >&2)
 mkdir -p models/small
-cp "$RUN/model.safetensors" models/small/model.safetensors
+# Shipped gzip-compressed (the f16 weights shrink by about a tenth; the loader reads .gz).
+gzip -9 -n -c "$RUN/model.safetensors" > models/small/model.safetensors.gz
 cp "$RUN/model.json" models/small/model.json
 cp "$RUN/loss_curve.png" models/small/loss_curve.png
 cp configs/small.toml models/small/train_config.toml
-echo "models/small/model.safetensors: $(du -h models/small/model.safetensors | cut -f1)"
+echo "models/small/model.safetensors.gz: $(du -h models/small/model.safetensors.gz | cut -f1)"

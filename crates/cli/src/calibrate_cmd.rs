@@ -29,7 +29,7 @@ pub struct CalibrateArgs {
 
 /// The threshold grid: 0.05, 0.10, ..., 0.95.
 pub fn grid() -> Vec<f32> {
-    (1..=19).map(|k| k as f32 * 0.05).collect()
+    (1..=19).map(|k| (f64::from(k) * 0.05) as f32).collect()
 }
 
 /// Pooled (intersection, union) at each threshold of `taus` for one frame: `prob` in [0, 1]

@@ -184,7 +184,9 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         None => (a.config.clone(), Some(PathBuf::from(model))),
     };
     // A trained model carries its configuration beside it (`model.json`).
-    let beside = path.as_ref().map(|p| p.with_extension("json"));
+    let beside = path
+        .as_ref()
+        .map(|p| nemosplat_model::Checkpoint::config_beside(p));
     let mut cfg = match beside.as_ref().filter(|j| j.is_file()) {
         Some(j) => {
             let text =
@@ -304,14 +306,14 @@ pub enum PartitionArg {
     AllStatic,
 }
 
-/// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors` of the
+/// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors.gz` of the
 /// source tree the binary was built from.
 pub fn default_model_path() -> PathBuf {
     match std::env::var_os("NEMOSPLAT_MODEL") {
         Some(p) => PathBuf::from(p),
         None => PathBuf::from(concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../../models/small/model.safetensors"
+            "/../../models/small/model.safetensors.gz"
         )),
     }
 }

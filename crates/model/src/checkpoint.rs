@@ -26,17 +26,42 @@ pub struct Checkpoint {
 
 impl Checkpoint {
     /// Reads a safetensors file (f32, f16 or bf16 tensors).
+    /// A name ending in `.gz` is a gzip-compressed safetensors file (the shipped model: f16
+    /// weights compress by about a tenth), decompressed in memory.
     pub fn from_safetensors(path: &Path, dtype: DType, dev: &Device) -> Result<Self> {
-        let tensors =
-            candle_core::safetensors::load(path, dev).map_err(|e| ModelError::Checkpoint {
-                path: path.display().to_string(),
-                msg: format!("cannot read safetensors: {e}"),
-            })?;
+        let fail = |msg: String| ModelError::Checkpoint {
+            path: path.display().to_string(),
+            msg,
+        };
+        let tensors = if path.extension().is_some_and(|e| e == "gz") {
+            use std::io::Read;
+            let file = std::fs::File::open(path).map_err(|e| fail(format!("cannot open: {e}")))?;
+            let mut bytes = Vec::new();
+            flate2::read::GzDecoder::new(std::io::BufReader::new(file))
+                .read_to_end(&mut bytes)
+                .map_err(|e| fail(format!("not a readable gzip file: {e}")))?;
+            candle_core::safetensors::load_buffer(&bytes, dev)
+                .map_err(|e| fail(format!("cannot read safetensors: {e}")))?
+        } else {
+            candle_core::safetensors::load(path, dev)
+                .map_err(|e| fail(format!("cannot read safetensors: {e}")))?
+        };
         Ok(Self::from_tensors(
             &path.display().to_string(),
             tensors,
             dtype,
         ))
+    }
+
+    /// The configuration file beside a checkpoint: `model.json` for `model.safetensors` or
+    /// `model.safetensors.gz`.
+    pub fn config_beside(path: &Path) -> std::path::PathBuf {
+        let base = if path.extension().is_some_and(|e| e == "gz") {
+            path.with_extension("")
+        } else {
+            path.to_path_buf()
+        };
+        base.with_extension("json")
     }
 
     /// Wraps tensors already in memory (`name` is used in errors).

@@ -149,6 +149,55 @@ fn half_precision_checkpoints_load() {
 }
 
 #[test]
+fn gzipped_checkpoints_load_the_same_tensors() {
+    use std::io::Write;
+    let (w, _) = fixture_weights();
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("model.safetensors");
+    candle_core::safetensors::save(&w, &plain).unwrap();
+    let gz = dir.path().join("model.safetensors.gz");
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    enc.write_all(&std::fs::read(&plain).unwrap()).unwrap();
+    std::fs::write(&gz, enc.finish().unwrap()).unwrap();
+    let a = Checkpoint::from_safetensors(&plain, DType::F32, &Device::Cpu).unwrap();
+    let b = Checkpoint::from_safetensors(&gz, DType::F32, &Device::Cpu).unwrap();
+    assert!(!w.is_empty(), "the fixture has weights");
+    for (k, t) in &w {
+        use nemosplat_model::Source;
+        let (x, y) = (a.get(k, t.dims()).unwrap(), b.get(k, t.dims()).unwrap());
+        let d = (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}: values");
+    }
+    // Every key of the gzipped file was read: nothing extra, nothing missing.
+    b.finish(&[]).unwrap();
+    // The configuration beside either file is model.json.
+    for p in [&plain, &gz] {
+        assert_eq!(
+            Checkpoint::config_beside(p),
+            dir.path().join("model.json"),
+            "{}",
+            p.display()
+        );
+    }
+    // A truncated or non-gzip file is refused naming it.
+    let bad = dir.path().join("broken.safetensors.gz");
+    std::fs::write(&bad, b"not gzip at all").unwrap();
+    let e = Checkpoint::from_safetensors(&bad, DType::F32, &Device::Cpu).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("broken.safetensors.gz") && msg.contains("gzip"),
+        "{msg}"
+    );
+}
+
+#[test]
 fn pos_embed_resize_matches_every_target_grid() {
     let j: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(fixture_dir().join("pos_embed_resize.json")).unwrap(),
