@@ -388,11 +388,16 @@ impl Sequence {
     /// steps); `None` when absent. Finer than the binary mask: translucent or tiny animals that
     /// never reach one half still show here.
     pub fn dynamic_alpha(&self, i: usize) -> Result<Option<Vec<f32>>> {
+        self.unit_map(DYNAMIC_ALPHA_DIR, i)
+    }
+
+    /// An 8-bit map of `[0, 1]` values of frame `i` from `dir`; `None` when `dir` is absent.
+    fn unit_map(&self, dir: &str, i: usize) -> Result<Option<Vec<f32>>> {
         self.check_index(i)?;
-        if !self.root.join(DYNAMIC_ALPHA_DIR).is_dir() {
+        if !self.root.join(dir).is_dir() {
             return Ok(None);
         }
-        let p = self.file(DYNAMIC_ALPHA_DIR, i, "png");
+        let p = self.file(dir, i, "png");
         let m = io::read_gray_png(&p)?;
         self.check_size(&p, m.width, m.height)?;
         Ok(Some(m.data.iter().map(|&v| v as f32 / 255.0).collect()))
@@ -401,14 +406,7 @@ impl Sequence {
     /// A prediction's dynamic probability for frame `i` (`[H, W]` in [0, 1], 8-bit steps);
     /// `None` when absent.
     pub fn dynamic_prob(&self, i: usize) -> Result<Option<Vec<f32>>> {
-        self.check_index(i)?;
-        if !self.root.join(DYNAMIC_PROB_DIR).is_dir() {
-            return Ok(None);
-        }
-        let p = self.file(DYNAMIC_PROB_DIR, i, "png");
-        let m = io::read_gray_png(&p)?;
-        self.check_size(&p, m.width, m.height)?;
-        Ok(Some(m.data.iter().map(|&v| v as f32 / 255.0).collect()))
+        self.unit_map(DYNAMIC_PROB_DIR, i)
     }
 
     /// Class-index map of frame `i` (`[H, W]`); `None` when absent.
