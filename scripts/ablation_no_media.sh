@@ -18,6 +18,8 @@ if [ ! -f "$RUN/checkpoint.json" ]; then
   fi
 fi
 "$BIN" train --config configs/small_no_media.toml --data out/train_data --out "$RUN" --resume
+# Its own mask threshold, chosen on the validation sequences as the shipped model's was.
+scripts/calibrate_tau.sh "$RUN/model.safetensors" "$RUN/calibrate"
 mkdir -p "$OUT/no_media"
 for name in boulder_201 coral_201 deepsea_201; do
   "$BIN" reconstruct "$OUT/gt/$name" --model "$RUN/model.safetensors" --novel-stamps-from "$OUT/gt/$name" \

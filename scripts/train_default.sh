@@ -29,3 +29,6 @@ cp "$RUN/model.json" models/small/model.json
 cp "$RUN/loss_curve.png" models/small/loss_curve.png
 cp configs/small.toml models/small/train_config.toml
 echo "models/small/model.safetensors.gz: $(du -h models/small/model.safetensors.gz | cut -f1)"
+# The dynamic-mask threshold, chosen on validation sequences (written into model.json).
+scripts/calibrate_tau.sh models/small/model.safetensors.gz out/calibrate_small
+cp out/calibrate_small/calibration.md models/small/calibration.md
