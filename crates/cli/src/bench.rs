@@ -148,6 +148,8 @@ struct Row {
     forward_ms: f64,
     forward_backward_ms: f64,
     gaussians_per_s: f64,
+    /// Median of `Render::composite_weights`.
+    weights_ms: f64,
     peak_forward_mib: f64,
     peak_forward_backward_mib: f64,
     /// Medians of the forward phases: project, bin, rasterize, compose.
@@ -212,6 +214,17 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
                 drop((r, gr));
             }
             let peak_fb = alloc::peak();
+            // The per-pixel compositing weights (the oracle's colour fit reads them once per
+            // frame), after a forward pass.
+            let r = render(&g, &cam, &s)?;
+            let mut cw = Vec::new();
+            for _ in 0..a.repeats {
+                let t = Instant::now();
+                let w = r.composite_weights();
+                cw.push(t.elapsed().as_secs_f64() * 1e3);
+                drop(w);
+            }
+            drop(r);
             let f = median(fwd);
             let row = Row {
                 gaussians: n,
@@ -221,6 +234,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
                 intersections: isect,
                 forward_ms: f,
                 forward_backward_ms: median(fb),
+                weights_ms: median(cw),
                 gaussians_per_s: n as f64 / (f / 1e3),
                 peak_forward_mib: mib(peak_f),
                 peak_forward_backward_mib: mib(peak_fb),
@@ -238,11 +252,11 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         a.repeats
     );
     println!();
-    println!("| Gaussians | image | visible | tile isects | forward ms | fwd+bwd ms | fwd+bwd / fwd | Gaussians/s (fwd) | peak heap fwd MiB | peak heap fwd+bwd MiB |");
-    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| Gaussians | image | visible | tile isects | forward ms | fwd+bwd ms | fwd+bwd / fwd | weights ms | Gaussians/s (fwd) | peak heap fwd MiB | peak heap fwd+bwd MiB |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
         println!(
-            "| {} | {}x{} | {} | {} | {:.1} | {:.1} | {:.2} | {:.2e} | {:.0} | {:.0} |",
+            "| {} | {}x{} | {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.2e} | {:.0} | {:.0} |",
             r.gaussians,
             r.width,
             r.height,
@@ -251,6 +265,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             r.forward_ms,
             r.forward_backward_ms,
             r.forward_backward_ms / r.forward_ms,
+            r.weights_ms,
             r.gaussians_per_s,
             r.peak_forward_mib,
             r.peak_forward_backward_mib
