@@ -264,6 +264,15 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         tau: a.tau.unwrap_or(cfg.fusion.tau),
         ..NetworkConfig::default()
     };
+    nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
+        Some(_) => "--tau".to_string(),
+        None => format!(
+            "fusion.tau of {}",
+            beside
+                .as_ref()
+                .map_or("the configuration".into(), |p| p.display().to_string())
+        ),
+    })?;
     let bar = crate::progress::bar("frames");
     let mut rec = network::reconstruct(&input, &net, text.as_ref(), &ncfg, |n| {
         bar.set_position(n as u64)

@@ -136,4 +136,21 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         "a missing shipped model is named: {err}"
     );
     assert!(!bad.exists(), "no output without a model");
+    // A threshold outside (0, 1] is refused before anything is written.
+    let o = run(&[
+        "reconstruct",
+        &s(&gt),
+        "--model",
+        "tiny",
+        "--tau",
+        "1.5",
+        "--out",
+        &s(&bad),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--tau") && err.contains("1.5"),
+        "a bad --tau is named: {err}"
+    );
+    assert!(!bad.exists(), "no output for a bad threshold");
 }

@@ -19,9 +19,21 @@ pub enum PixelRole {
     Water,
 }
 
+/// `tau` must lie in `(0, 1]`: 0 would make every pixel dynamic, above 1 none.
+pub fn check_tau(tau: f32) -> Result<()> {
+    if tau > 0.0 && tau <= 1.0 {
+        Ok(())
+    } else {
+        Err(crate::SceneError::Invalid(format!(
+            "the dynamic-mask threshold tau = {tau} is outside (0, 1]"
+        )))
+    }
+}
+
 /// Roles of the pixels of one frame: `dynamic_prob: [H*W]`, `water: [H*W]` (true on open water).
 pub fn roles(dynamic_prob: &[f32], water: &[bool], tau: f32) -> Result<Vec<PixelRole>> {
     check_len("water mask", water.len(), dynamic_prob.len())?;
+    check_tau(tau)?;
     Ok(dynamic_prob
         .iter()
         .zip(water)
