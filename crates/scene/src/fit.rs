@@ -55,8 +55,9 @@ pub enum FitSpace {
 pub struct FitConfig {
     /// Majorise-minimise steps (each a sparse product with the frames' compositing weights).
     pub iterations: usize,
-    /// Step length in units of the majoriser's (1 is the guaranteed-monotone step; up to just
-    /// under 2 is stable for the unconstrained problem).
+    /// Step length in units of the majoriser's: 1 is the step the momentum schedule's
+    /// convergence proof assumes (without momentum it never raises the loss); must lie in
+    /// (0, 2).
     pub relaxation: f32,
     pub space: FitSpace,
 }
@@ -106,6 +107,18 @@ fn water_terms(tg: &FitTarget<'_>, n: usize) -> Result<(Vec<f32>, Vec<f32>)> {
     crate::check_len("fit target observed [H,W,3]", tg.observed.len(), 3 * n)?;
     crate::check_len("fit target depth [H,W]", tg.depth.len(), n)?;
     crate::check_len("fit target medium [H,W,3]", tg.medium.beta_d.len(), 3 * n)?;
+    if let Some(k) = tg.observed.iter().position(|v| !v.is_finite()) {
+        return Err(SceneError::Invalid(format!(
+            "colour fit: the observed frame holds {} at value {k}",
+            tg.observed[k]
+        )));
+    }
+    if let Some(p) = tg.depth.iter().position(|v| !v.is_finite()) {
+        return Err(SceneError::Invalid(format!(
+            "colour fit: the depth holds {} at pixel {p}",
+            tg.depth[p]
+        )));
+    }
     let mut t = vec![0f32; 3 * n];
     let mut b = vec![0f32; 3 * n];
     for p in 0..n {

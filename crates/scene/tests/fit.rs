@@ -201,6 +201,12 @@ fn bad_input_is_an_error() {
     bad[0].observed = &short;
     let e = fit_colours(&mut s, &bad, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("observed"), "{e}");
+    let mut nan = obs[0].clone();
+    nan[7] = f32::NAN;
+    let mut bad = t.clone();
+    bad[0].observed = &nan;
+    let e = fit_colours(&mut s, &bad, &FitConfig::default()).unwrap_err();
+    assert!(e.to_string().contains("NaN"), "{e}");
     let mut s3 = truth.clone();
     s3.static_set.sh_degree = 1;
     let e = fit_colours(&mut s3, &t, &FitConfig::default()).unwrap_err();
