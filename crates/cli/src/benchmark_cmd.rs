@@ -195,11 +195,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
         ));
     }
     // The IoU of two empty masks is 1 (nothing to find, nothing found), of "none" otherwise 0.
-    let iou = if union == 0 {
-        1.0
-    } else {
-        inter as f64 / union as f64
-    };
+    let iou = crate::calibrate_cmd::iou((inter as u64, union as u64));
     let base_iou = if union == 0 { 1.0 } else { 0.0 };
     // Novel views between frames.
     let gh = gt

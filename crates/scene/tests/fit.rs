@@ -40,7 +40,7 @@ fn scene(seed: u64) -> Scene4D {
             }
         }
     }
-    let mut fish = GaussianSet {
+    let fish = GaussianSet {
         means: vec![0.05, 0.0, 1.5],
         opacities: vec![0.95],
         scales: vec![0.04, 0.03, 0.03],
@@ -48,7 +48,6 @@ fn scene(seed: u64) -> Scene4D {
         harmonics: vec![0.8, -0.5, 0.2],
         sh_degree: 0,
     };
-    fish.sh_degree = 0;
     let medium = Medium::uniform(W, H, [0.4, 0.2, 0.1], [0.3, 0.3, 0.2], [0.1, 0.3, 0.4]);
     let frames = (0..2)
         .map(|i| {
@@ -81,16 +80,11 @@ fn recorded(s: &Scene4D) -> Vec<Vec<f32>> {
 }
 
 fn max_err(s: &Scene4D, obs: &[Vec<f32>]) -> f32 {
-    let depth = vec![DEPTH; W * H];
-    let mut m = 0f32;
-    for (i, o) in obs.iter().enumerate() {
-        let r = s.render_frame(i, Water::Without).unwrap();
-        let f = form(&r.clean, &depth, s.frames[i].medium.as_ref().unwrap()).unwrap();
-        for (a, b) in f.iter().zip(o) {
-            m = m.max((a - b).abs());
-        }
-    }
-    m
+    recorded(s)
+        .iter()
+        .flatten()
+        .zip(obs.iter().flatten())
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
 }
 
 fn targets<'a>(s: &'a Scene4D, obs: &'a [Vec<f32>], depth: &'a [f32]) -> Vec<FitTarget<'a>> {
