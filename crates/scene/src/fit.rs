@@ -16,8 +16,14 @@
 //! majorise-minimise steps with the Hessian's row sums as the diagonal,
 //! `D_g = sum_p t_p^2 w_pg a_p` (`a_p = sum_g w_pg`, the rendered alpha): `D - H` is diagonally
 //! dominant, so the step `c -= grad / D`, projected on `[0, 1]`, never raises the loss (de
-//! Pierro's / SART's argument); Nesterov's momentum (FISTA) speeds it up. What it does not do: move, resize or
-//! re-weight any Gaussian, or touch higher SH bands (degree-0 sets only).
+//! Pierro's / SART's argument); Nesterov's momentum (FISTA) speeds it up.
+//!
+//! The static set must also stand on its own: novel views and the static scene render it
+//! without any frame's dynamic set, and where a frame's own Gaussians cover static ones (the
+//! oracle's silhouettes and the rims of moving objects) the recorded frames say nothing of
+//! those static colours. [`FitOrder::Combined`] (the default) adds, per frame, the static set
+//! alone against the frame's static pixels to the objective. What it does not do: move, resize
+//! or re-weight any Gaussian, or touch higher SH bands (degree-0 sets only).
 
 use crate::gaussian::GaussianSet;
 use crate::scene4d::Scene4D;
@@ -35,6 +41,10 @@ pub struct FitTarget<'a> {
     /// keeps the problem linear).
     pub depth: &'a [f32],
     pub medium: &'a Medium,
+    /// `[H, W]`: the pixels where the static scene itself is seen (no moving object in front of
+    /// it or blended into it), which [`FitOrder::StaticFirst`] and [`FitOrder::Combined`] fit
+    /// the static set alone to; `None`: the frame has no static-only term.
+    pub static_pixels: Option<&'a [bool]>,
 }
 
 /// Where the fit measures its residuals.
@@ -50,6 +60,24 @@ pub enum FitSpace {
     Restored,
 }
 
+/// Which colours are fitted to what, in which order.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitOrder {
+    /// Every colour at once against the frames rendered as recorded (static set and the frame's
+    /// dynamic set). Where a frame's own Gaussians cover static ones (silhouettes, the rims of
+    /// moving objects), those static colours are seen by no frame and keep their start value.
+    Joint,
+    /// First the static set alone against every frame's static pixels (so that it stands on its
+    /// own, as the static scene and novel views render it), then the dynamic sets with the
+    /// static colours fixed.
+    StaticFirst,
+    /// Both objectives at once, every colour free: the frames as recorded plus the static set
+    /// alone against the frames' static pixels.
+    #[default]
+    Combined,
+}
+
 /// Settings of [`fit_colours`].
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FitConfig {
@@ -60,6 +88,17 @@ pub struct FitConfig {
     /// (0, 2).
     pub relaxation: f32,
     pub space: FitSpace,
+    #[serde(default)]
+    pub order: FitOrder,
+    /// Weight of the static-only term against the recorded frames in [`FitOrder::Combined`]
+    /// (> 0): above 1 the static set leans towards standing alone (novel views), below towards
+    /// the frames as recorded.
+    #[serde(default = "one")]
+    pub static_weight: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 impl Default for FitConfig {
@@ -68,6 +107,8 @@ impl Default for FitConfig {
             iterations: 30,
             relaxation: 1.0,
             space: FitSpace::Restored,
+            order: FitOrder::default(),
+            static_weight: 1.0,
         }
     }
 }
@@ -78,6 +119,9 @@ pub struct FitReport {
     /// The RMS residual (in the fit's [`FitSpace`]) over every pixel and channel, at each step's
     /// extrapolated point and, last, at the result.
     pub rms: Vec<f64>,
+    /// The same for the static-only stage of [`FitOrder::StaticFirst`] (over the static
+    /// pixels; empty otherwise).
+    pub static_rms: Vec<f64>,
 }
 
 /// Colours of a degree-0 set, `[N, 3]` (the activated SH DC term).
@@ -242,6 +286,12 @@ pub fn fit_colours(
             cfg.relaxation
         )));
     }
+    if !(cfg.static_weight > 0.0 && cfg.static_weight.is_finite()) {
+        return Err(SceneError::Invalid(format!(
+            "colour fit static weight {} is not a positive number",
+            cfg.static_weight
+        )));
+    }
     let settings = RenderSettings::<f32>::default();
     let ns = scene.static_set.len();
     // The global colour vector: static set, then each frame's dynamic set.
@@ -251,30 +301,26 @@ pub fn fit_colours(
         dyn_start.push(x.len() / 3);
         x.extend(colours_of(d)?);
     }
-    let len = x.len();
-    let mut systems = Vec::with_capacity(nf);
+    let mut water = Vec::with_capacity(nf);
     for (i, frame) in scene.frames.iter().enumerate() {
         let n = frame.camera.width * frame.camera.height;
-        let (t, b) = water_terms(&targets[i], n)?;
-        let mut set = scene.static_set.clone();
-        set.extend(&scene.dynamic[i])?;
+        water.push(water_terms(&targets[i], n)?);
+        if let Some(m) = targets[i].static_pixels {
+            crate::check_len("fit target static pixels [H,W]", m.len(), n)?;
+        }
+    }
+    let system = |set: &GaussianSet, i: usize, cols: &dyn Fn(u32) -> u32, keep: Option<&[bool]>| {
+        let frame = &scene.frames[i];
+        let (t, b) = &water[i];
         let r = render(&set.to_splat(), &frame.camera, &settings)?;
         let cw = r.composite_weights();
-        let cols = cw
-            .ids
-            .iter()
-            .map(|&g| {
-                let g = g as usize;
-                (if g < ns { g } else { dyn_start[i] + g - ns }) as u32
-            })
-            .collect();
         let mut target: Vec<f32> = targets[i]
             .observed
             .iter()
-            .zip(&b)
+            .zip(b)
             .map(|(&o, &b)| o - b)
             .collect();
-        let mut scale = t;
+        let mut scale = t.clone();
         if cfg.space == FitSpace::Restored {
             for (a, y) in scale.iter_mut().zip(target.iter_mut()) {
                 let d = a.max(DEFAULT_T_MIN);
@@ -282,23 +328,99 @@ pub fn fit_colours(
                 *y /= d;
             }
         }
-        systems.push(FrameSystem {
+        // A pixel left out weighs nothing: no residual, gradient or majoriser term; a kept one
+        // of the static-only term weighs `static_weight` (its residual scaled by the root).
+        if let Some(keep) = keep {
+            let r = cfg.static_weight.sqrt();
+            for (p, &k) in keep.iter().enumerate() {
+                let f = if k { r } else { 0.0 };
+                for v in scale[3 * p..3 * p + 3]
+                    .iter_mut()
+                    .chain(&mut target[3 * p..3 * p + 3])
+                {
+                    *v *= f;
+                }
+            }
+        }
+        Ok::<_, SceneError>(FrameSystem {
             offsets: cw.offsets,
-            cols,
+            cols: cw.ids.iter().map(|&g| cols(g)).collect(),
             weights: cw.weights,
             scale,
             target,
-        });
+        })
+    };
+    let mut report = FitReport::default();
+    let mut frozen = 0;
+    if cfg.order == FitOrder::StaticFirst && ns > 0 {
+        let systems = (0..nf)
+            .filter_map(|i| {
+                targets[i]
+                    .static_pixels
+                    .map(|m| system(&scene.static_set, i, &|g| g, Some(m)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        // Without any static pixels there is nothing to fit first (and nothing to freeze).
+        if !systems.is_empty() {
+            let mut xs = x[..3 * ns].to_vec();
+            report.static_rms = solve(&systems, &mut xs, 0, cfg);
+            x[..3 * ns].copy_from_slice(&xs);
+            frozen = 3 * ns;
+        }
     }
-    let (d, _) = sum_over_frames(&systems, len, |s, buf| {
+    let mut systems = Vec::with_capacity(2 * nf);
+    if cfg.order == FitOrder::Combined && ns > 0 {
+        for (i, tg) in targets.iter().enumerate() {
+            if let Some(m) = tg.static_pixels {
+                systems.push(system(&scene.static_set, i, &|g| g, Some(m))?);
+            }
+        }
+    }
+    for i in 0..nf {
+        let mut set = scene.static_set.clone();
+        set.extend(&scene.dynamic[i])?;
+        let start = dyn_start[i] as u32;
+        let n_static = ns as u32;
+        let cols = move |g: u32| {
+            if g < n_static {
+                g
+            } else {
+                start + g - n_static
+            }
+        };
+        systems.push(system(&set, i, &cols, None)?);
+    }
+    report.rms = solve(&systems, &mut x, frozen, cfg);
+    tracing::info!(
+        steps = cfg.iterations,
+        rms_before = report.rms.first().copied().unwrap_or(f64::NAN),
+        rms_after = report.rms.last().copied().unwrap_or(f64::NAN),
+        "colour fit: residual over the frames"
+    );
+    set_colours(&mut scene.static_set, &x[..3 * ns]);
+    for (i, set) in scene.dynamic.iter_mut().enumerate() {
+        let a = 3 * dyn_start[i];
+        set_colours(set, &x[a..a + set.harmonics.len()]);
+    }
+    Ok(report)
+}
+
+/// Majorise-minimise steps with FISTA momentum on `x` (values before `frozen` stay fixed);
+/// returns the RMS residual at each step's extrapolated point and, last, at the result.
+fn solve(systems: &[FrameSystem], x: &mut Vec<f32>, frozen: usize, cfg: &FitConfig) -> Vec<f64> {
+    let len = x.len();
+    let (d, _) = sum_over_frames(systems, len, |s, buf| {
         s.majoriser(buf);
         0.0
     });
-    let n_values: usize = systems.iter().map(|s| s.scale.len()).sum();
+    let n_values: usize = systems
+        .iter()
+        .map(|s| s.scale.iter().filter(|&&v| v != 0.0).count())
+        .sum();
     let rms = |se: f64| (se / n_values.max(1) as f64).sqrt();
     // Nesterov's momentum on the majorise-minimise step (FISTA's schedule): the plain step
     // crawls where many Gaussians overlap.
-    let mut report = FitReport::default();
+    let mut out = Vec::with_capacity(cfg.iterations + 1);
     let mut prev = x.clone();
     let mut momentum_t = 1f64;
     for it in 0..cfg.iterations {
@@ -308,34 +430,30 @@ pub fn fit_colours(
         let y: Vec<f32> = x
             .iter()
             .zip(&prev)
-            .map(|(&c, &p)| (c + beta * (c - p)).clamp(1e-4, 1.0))
+            .enumerate()
+            .map(|(k, (&c, &p))| {
+                if k < frozen {
+                    c
+                } else {
+                    (c + beta * (c - p)).clamp(1e-4, 1.0)
+                }
+            })
             .collect();
-        let (g, se) = sum_over_frames(&systems, len, |s, buf| s.gradient(&y, buf));
-        report.rms.push(rms(se));
+        let (g, se) = sum_over_frames(systems, len, |s, buf| s.gradient(&y, buf));
+        out.push(rms(se));
         tracing::debug!(step = it, rms = rms(se), "colour fit");
-        std::mem::swap(&mut x, &mut prev);
+        std::mem::swap(x, &mut prev);
         for k in 0..len {
             // A colour no pixel sees (d = 0) stays; colours stay strictly positive so that the
             // rasterizer's clamp at 0 never cuts the gradient.
-            x[k] = if d[k] > 1e-12 {
+            x[k] = if k >= frozen && d[k] > 1e-12 {
                 (y[k] - cfg.relaxation * g[k] / d[k]).clamp(1e-4, 1.0)
             } else {
                 y[k]
             };
         }
     }
-    let (_, se) = sum_over_frames(&systems, len, |s, buf| s.gradient(&x, buf));
-    report.rms.push(rms(se));
-    tracing::info!(
-        steps = cfg.iterations,
-        rms_before = report.rms.first().copied().unwrap_or(f64::NAN),
-        rms_after = rms(se),
-        "colour fit: residual over the frames"
-    );
-    set_colours(&mut scene.static_set, &x[..3 * ns]);
-    for (i, set) in scene.dynamic.iter_mut().enumerate() {
-        let a = 3 * dyn_start[i];
-        set_colours(set, &x[a..a + set.harmonics.len()]);
-    }
-    Ok(report)
+    let (_, se) = sum_over_frames(systems, len, |s, buf| s.gradient(x, buf));
+    out.push(rms(se));
+    out
 }

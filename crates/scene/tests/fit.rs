@@ -4,9 +4,9 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
 use nemosplat_medium::{form, Medium};
-use nemosplat_scene::fit::{fit_colours, FitConfig, FitSpace, FitTarget};
+use nemosplat_scene::fit::{fit_colours, FitConfig, FitOrder, FitSpace, FitTarget};
 use nemosplat_scene::gaussian::GaussianSet;
-use nemosplat_scene::scene4d::{Scene4D, SceneFrame, Water};
+use nemosplat_scene::scene4d::{Content, Scene4D, SceneFrame, Water};
 use nemosplat_splat::sh::SH_C0;
 use nemosplat_splat::Camera;
 use rand::{Rng, SeedableRng};
@@ -87,23 +87,60 @@ fn max_err(s: &Scene4D, obs: &[Vec<f32>]) -> f32 {
         .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
 }
 
-fn targets<'a>(s: &'a Scene4D, obs: &'a [Vec<f32>], depth: &'a [f32]) -> Vec<FitTarget<'a>> {
-    obs.iter()
-        .zip(&s.frames)
-        .map(|(o, f)| FitTarget {
-            observed: o,
-            depth,
-            medium: f.medium.as_ref().unwrap(),
+/// Per frame, the pixels no dynamic Gaussian reaches (alpha of the frame's dynamic set alone).
+fn static_pixels(s: &Scene4D) -> Vec<Vec<bool>> {
+    (0..s.frames.len())
+        .map(|i| {
+            let only = Scene4D {
+                static_set: GaussianSet::default(),
+                ..s.clone()
+            };
+            let r = only.render_frame(i, Water::Without).unwrap();
+            r.alpha.iter().map(|&a| a < 1e-3).collect()
         })
         .collect()
 }
 
+fn targets<'a>(
+    s: &'a Scene4D,
+    obs: &'a [Vec<f32>],
+    depth: &'a [f32],
+    stat: &'a [Vec<bool>],
+) -> Vec<FitTarget<'a>> {
+    obs.iter()
+        .zip(&s.frames)
+        .zip(stat)
+        .map(|((o, f), m)| FitTarget {
+            observed: o,
+            depth,
+            medium: f.medium.as_ref().unwrap(),
+            static_pixels: Some(m),
+        })
+        .collect()
+}
+
+fn mean_err(s: &Scene4D, obs: &[Vec<f32>]) -> f32 {
+    let r = recorded(s);
+    let n: usize = r.iter().map(Vec::len).sum();
+    r.iter()
+        .flatten()
+        .zip(obs.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .sum::<f32>()
+        / n as f32
+}
+
 #[test]
 fn fit_recovers_frames_rendered_from_known_colours() {
-    for space in [FitSpace::Observed, FitSpace::Restored] {
+    let orders = [FitOrder::Joint, FitOrder::StaticFirst, FitOrder::Combined];
+    for (space, order) in [FitSpace::Observed, FitSpace::Restored]
+        .into_iter()
+        .flat_map(|s| orders.map(|o| (s, o)))
+    {
         let truth = scene(3);
         let obs = recorded(&truth);
         let depth = vec![DEPTH; W * H];
+        let stat = static_pixels(&truth);
         // Start from every Gaussian grey.
         let mut s = truth.clone();
         for h in s.static_set.harmonics.iter_mut() {
@@ -115,33 +152,43 @@ fn fit_recovers_frames_rendered_from_known_colours() {
         let before = max_err(&s, &obs);
         let report = fit_colours(
             &mut s,
-            &targets(&truth, &obs, &depth),
+            &targets(&truth, &obs, &depth, &stat),
             &FitConfig {
                 iterations: 300,
                 space,
+                order,
                 ..FitConfig::default()
             },
         )
         .unwrap();
         let after = max_err(&s, &obs);
-        let (first, last) = (report.rms[0], *report.rms.last().unwrap());
+        // Static-first: from the grey start of its static stage to the end of its second.
+        let first = report.static_rms.first().copied().unwrap_or(report.rms[0]);
+        let last = *report.rms.last().unwrap();
         assert!(
             before > 0.05,
-            "{space:?}: the grey start is far off ({before})"
+            "{space:?} {order:?}: the grey start is far off ({before})"
         );
         assert!(
             last < first * 0.02,
-            "{space:?}: residual {first} -> {last}: the fit did not converge"
+            "{space:?} {order:?}: residual {first} -> {last}: the fit did not converge"
         );
         // Through the real rasterizer and formation model (not the fit's sparse maps).
+        // Static-first cannot correct its frozen static colours for what the moving object's
+        // fit needs at its border.
+        let tol = if order == FitOrder::StaticFirst {
+            1e-2
+        } else {
+            5e-3
+        };
         assert!(
-            after < 5e-3,
-            "{space:?}: re-rendered frames off by {after} after the fit"
+            after < tol,
+            "{space:?} {order:?}: re-rendered frames off by {after} after the fit"
         );
         // The moving object's colour, seen in frame 1 only, is fitted too.
         assert!(
             (s.dynamic[1].harmonics[0] - truth.dynamic[1].harmonics[0]).abs() < 0.05,
-            "{space:?}: dynamic colour {} vs {}",
+            "{space:?} {order:?}: dynamic colour {} vs {}",
             s.dynamic[1].harmonics[0],
             truth.dynamic[1].harmonics[0]
         );
@@ -153,10 +200,11 @@ fn fit_started_at_the_truth_stays_there() {
     let truth = scene(4);
     let obs = recorded(&truth);
     let depth = vec![DEPTH; W * H];
+    let stat = static_pixels(&truth);
     let mut s = truth.clone();
     let report = fit_colours(
         &mut s,
-        &targets(&truth, &obs, &depth),
+        &targets(&truth, &obs, &depth, &stat),
         &FitConfig::default(),
     )
     .unwrap();
@@ -176,8 +224,9 @@ fn bad_input_is_an_error() {
     let truth = scene(5);
     let obs = recorded(&truth);
     let depth = vec![DEPTH; W * H];
+    let stat = static_pixels(&truth);
     let mut s = truth.clone();
-    let t = targets(&truth, &obs, &depth);
+    let t = targets(&truth, &obs, &depth, &stat);
     let e = fit_colours(&mut s, &t[..1], &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("1 targets"), "{e}");
     let e = fit_colours(
@@ -201,8 +250,113 @@ fn bad_input_is_an_error() {
     bad[0].observed = &nan;
     let e = fit_colours(&mut s, &bad, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("NaN"), "{e}");
+    let e = fit_colours(
+        &mut s,
+        &t,
+        &FitConfig {
+            static_weight: 0.0,
+            ..FitConfig::default()
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("static weight"), "{e}");
     let mut s3 = truth.clone();
     s3.static_set.sh_degree = 1;
     let e = fit_colours(&mut s3, &t, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("degree"), "{e}");
+}
+
+/// The oracle's situation: in every frame, the frame's own copies of some static Gaussians
+/// (a little nearer, nearly opaque) cover them, so the recorded frames say nothing of those
+/// static colours. The joint fit leaves them where they started (grey); the static-only term
+/// recovers them, and the frames are still reproduced.
+#[test]
+fn static_only_term_fits_static_colours_that_frame_gaussians_hide() {
+    let mut truth = scene(6);
+    truth.dynamic = vec![GaussianSet::default(), GaussianSet::default()];
+    let obs = recorded(&truth);
+    let depth = vec![DEPTH; W * H];
+    let s0 = &truth.static_set;
+    let mut cover = GaussianSet::default();
+    for g in 0..s0.len() {
+        let m = &s0.means[3 * g..3 * g + 3];
+        if m[0].abs() < 0.3 && m[1].abs() < 0.2 {
+            cover.means.extend(m.iter().map(|v| v * 0.98));
+            cover.opacities.push(0.995);
+            cover.scales.extend_from_slice(&s0.scales[3 * g..3 * g + 3]);
+            cover
+                .rotations_xyzw
+                .extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+            cover.harmonics.extend_from_slice(&[0.0; 3]);
+        }
+    }
+    assert!(
+        cover.len() > 100,
+        "the cover holds {} Gaussians",
+        cover.len()
+    );
+    let mut start = truth.clone();
+    start.static_set.harmonics.fill(0.0);
+    start.dynamic = vec![cover.clone(), cover];
+    // No moving object: every pixel shows the static scene.
+    let every = vec![vec![true; W * H]; 2];
+    let t = targets(&truth, &obs, &depth, &every);
+    // Mean error of the static set alone, seen from frame 0, against the truth.
+    let static_err = |s: &Scene4D| {
+        let view = |s: &Scene4D| {
+            s.render(
+                &s.frames[0].camera,
+                Content::StaticOnly,
+                Water::Without,
+                None,
+            )
+            .unwrap()
+            .clean
+        };
+        let (a, b) = (view(s), view(&truth));
+        a.iter().zip(&b).map(|(a, b)| (a - b).abs()).sum::<f32>() / a.len() as f32
+    };
+    let grey = static_err(&start);
+    let mut errs = Vec::new();
+    for order in [FitOrder::Joint, FitOrder::StaticFirst, FitOrder::Combined] {
+        let mut s = start.clone();
+        let cfg = FitConfig {
+            iterations: 300,
+            order,
+            ..FitConfig::default()
+        };
+        let report = fit_colours(&mut s, &t, &cfg).unwrap();
+        assert_eq!(
+            report.static_rms.is_empty(),
+            order != FitOrder::StaticFirst,
+            "{order:?}: static-stage residuals"
+        );
+        errs.push((mean_err(&s, &obs), static_err(&s)));
+    }
+    let [(j_frames, j_alone), (sf_frames, sf_alone), (c_frames, c_alone)] = errs[..] else {
+        unreachable!()
+    };
+    // The cover (opacity 0.995, 2 % nearer) cannot copy the 0.9-opacity wall exactly, so no
+    // order reproduces the frames exactly; the static-only term must cost them little.
+    assert!(
+        j_frames < 0.01,
+        "joint: frames off by {j_frames} on average"
+    );
+    for (name, f) in [("static-first", sf_frames), ("combined", c_frames)] {
+        assert!(
+            f < j_frames + 0.005,
+            "{name}: frames off by {f} on average (joint {j_frames})"
+        );
+    }
+    assert!(
+        j_alone > 0.1 * grey,
+        "joint: the hidden static colours should stay near grey (static view off by {j_alone}, \
+         {grey} at the start)"
+    );
+    for (name, a) in [("static-first", sf_alone), ("combined", c_alone)] {
+        assert!(
+            a < 0.1 * j_alone,
+            "{name}: the static set alone is off by {a} (joint {j_alone})"
+        );
+    }
 }
