@@ -62,10 +62,11 @@ pub struct ReconstructArgs {
     /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
     #[arg(long, default_value_t = 0.25)]
     pub voxel_sigma: f32,
-    /// Oracle mode: keep silhouette pixels out of the static scene (sharper training views,
-    /// emptier rims in novel views).
-    #[arg(long)]
-    pub no_edge_fill: bool,
+    /// Oracle mode: which silhouette pixels (those with the depth of one side) join the static
+    /// scene: the far side is the background strip that parallax uncovers in novel views; the
+    /// near side is the foreground's rim, whose blended colour other views show as a fringe.
+    #[arg(long, value_enum, default_value_t = EdgeFillArg::FarSide)]
+    pub edge_fill: EdgeFillArg,
     /// Gaussian size in pixels of footprint, in oracle mode.
     #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
@@ -73,6 +74,13 @@ pub struct ReconstructArgs {
     /// the oracle's geometry); 0 keeps each Gaussian's own pixel colour.
     #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().iterations)]
     pub colour_fit_steps: usize,
+    /// Oracle mode: what the colour fit fits first.
+    #[arg(long, value_enum, default_value_t = FitOrderArg::Combined)]
+    pub colour_fit_order: FitOrderArg,
+    /// Oracle mode, `--colour-fit-order combined`: weight of the static set alone against the
+    /// frames' static pixels, relative to the frames as recorded.
+    #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().static_weight)]
+    pub colour_fit_static_weight: f32,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -106,9 +114,19 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         voxel_size: a.voxel_size,
         voxel_sigma: a.voxel_sigma,
         footprint_px: a.footprint_px,
-        pure_edges_static: !a.no_edge_fill,
+        edge_fill: match a.edge_fill {
+            EdgeFillArg::Off => oracle::EdgeFill::Off,
+            EdgeFillArg::FarSide => oracle::EdgeFill::FarSide,
+            EdgeFillArg::BothSides => oracle::EdgeFill::BothSides,
+        },
         colour_fit: (a.colour_fit_steps > 0).then(|| nemosplat_scene::fit::FitConfig {
             iterations: a.colour_fit_steps,
+            order: match a.colour_fit_order {
+                FitOrderArg::Joint => nemosplat_scene::fit::FitOrder::Joint,
+                FitOrderArg::StaticFirst => nemosplat_scene::fit::FitOrder::StaticFirst,
+                FitOrderArg::Combined => nemosplat_scene::fit::FitOrder::Combined,
+            },
+            static_weight: a.colour_fit_static_weight,
             ..Default::default()
         }),
         ..OracleConfig::default()
@@ -313,6 +331,26 @@ pub enum PartitionArg {
     Disentangler,
     /// Every Gaussian static (the "without disentangler" ablation).
     AllStatic,
+}
+
+/// `oracle::EdgeFill` on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EdgeFillArg {
+    Off,
+    FarSide,
+    BothSides,
+}
+
+/// `nemosplat_scene::fit::FitOrder` on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FitOrderArg {
+    /// Every colour at once against the frames as recorded.
+    Joint,
+    /// The static set alone against the frames' static pixels first (it then stands on its own
+    /// in novel views), then the frames' own Gaussians.
+    StaticFirst,
+    /// Both objectives at once.
+    Combined,
 }
 
 /// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors.gz` of the

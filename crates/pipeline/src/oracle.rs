@@ -36,12 +36,9 @@ pub struct OracleConfig {
     /// surfaces (silhouettes): their Gaussian moves to the nearest surface around them (3x3
     /// minimum) — a thin rim on the foreground object — instead of floating between the two.
     pub edge_rel_depth: f32,
-    /// Whether silhouette pixels whose depth is that of one side join the static scene (at a
-    /// lower confidence). A trade-off: with median ground-truth depth every silhouette pixel has
-    /// one side's depth but a colour blended from both, a rim other views show (without them,
-    /// coral J 29.3 -> 30.8 dB and I_obs 37.5 -> 38.7), but without them no view fills the rim
-    /// a silhouette leaves (boulder novel views 30.2 -> 28.2 dB). On by default.
-    pub pure_edges_static: bool,
+    /// Which silhouette pixels whose depth is that of one side join the static scene (at a
+    /// lower confidence); see [`EdgeFill`].
+    pub edge_fill: EdgeFill,
     /// Confidence (log-weight) taken off those silhouette pixels in the static fusion.
     pub edge_conf_penalty: f32,
     /// Frames on each side whose view of a surface point is averaged into its colour (0: each
@@ -61,6 +58,24 @@ pub struct OracleConfig {
     pub frame_pull: f32,
 }
 
+/// Silhouette pixels in the static scene. With median ground-truth depth every silhouette pixel
+/// has the depth of one side but a colour blended from both. A pixel on the near side is the
+/// foreground's rim, a blend other views show as a fringe; one on the far side is the
+/// background next to the silhouette, the strip that parallax uncovers in other views, which
+/// no interior pixel may have seen. Static novel views of the seed-7 `nemosplat synth` presets
+/// (coral / boulder / deepsea, dB, with the default combined colour fit): off 30.22 / 30.24 /
+/// 39.77, far side 30.10 / 32.46 / 40.86, both sides 29.33 / 33.52 / 41.34.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeFill {
+    /// Silhouette pixels stay with their frame.
+    Off,
+    /// Far-side pixels join the static scene.
+    FarSide,
+    /// Both sides join it.
+    BothSides,
+}
+
 impl Default for OracleConfig {
     fn default() -> Self {
         OracleConfig {
@@ -71,7 +86,7 @@ impl Default for OracleConfig {
             tau: DEFAULT_TAU,
             edge_rel_depth: 0.03,
             guard_px: 2,
-            pure_edges_static: true,
+            edge_fill: EdgeFill::FarSide,
             edge_conf_penalty: 5.0,
             consensus_window: 12,
             colour_fit: Some(FitConfig::default()),
@@ -113,6 +128,15 @@ pub fn depth_edges(depth: &[f32], w: usize, h: usize, rel: f32) -> Vec<bool> {
     e
 }
 
+/// Which side of a silhouette a pixel's depth is on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EdgeSide {
+    /// The nearest surface of its 3x3 neighbourhood (the foreground's rim).
+    Near,
+    /// The farthest (the background beside the silhouette).
+    Far,
+}
+
 /// Edge pixels whose depth is within `rel` of the nearest or the farthest surface of their 3x3
 /// neighbourhood (open water left out): samples of one surface rather than blends.
 pub fn pure_edges(
@@ -122,8 +146,8 @@ pub fn pure_edges(
     w: usize,
     h: usize,
     rel: f32,
-) -> Vec<bool> {
-    let mut out = vec![false; w * h];
+) -> Vec<Option<EdgeSide>> {
+    let mut out = vec![None; w * h];
     for y in 0..h {
         for x in 0..w {
             let p = y * w + x;
@@ -140,7 +164,13 @@ pub fn pure_edges(
                     }
                 }
             }
-            out[p] = (d - mn) <= rel * d * 0.5 || (mx - d) <= rel * d * 0.5;
+            out[p] = if (d - mn) <= rel * d * 0.5 {
+                Some(EdgeSide::Near)
+            } else if (mx - d) <= rel * d * 0.5 {
+                Some(EdgeSide::Far)
+            } else {
+                None
+            };
         }
     }
     out
@@ -344,6 +374,9 @@ pub fn build(
     let mut frames = Vec::with_capacity(gt.len());
     let mut truth = Vec::with_capacity(gt.len());
     let mut observed = Vec::with_capacity(gt.len());
+    // Per frame, the pixels no moving object touches (guard ring included): what the static
+    // set alone must reproduce.
+    let mut static_px = Vec::with_capacity(gt.len());
     let mut loaded = (0..gt.len())
         .map(|i| load_frame(gt, i))
         .collect::<Result<Vec<_>>>()?;
@@ -392,6 +425,7 @@ pub fn build(
             None => dyn_mask.clone(),
         };
         let guard = dilate(&touched, w, h, cfg.guard_px);
+        static_px.push(guard.iter().map(|&g| !g).collect::<Vec<bool>>());
         // Silhouette pixels are view-specific blends as well: they stay with their frame.
         let local: Vec<bool> = guard.iter().zip(&edges).map(|(&g, &e)| g || e).collect();
         let prob: Vec<f32> = local.iter().map(|&m| if m { 1.0 } else { 0.0 }).collect();
@@ -413,7 +447,13 @@ pub fn build(
         }
         // Pure silhouette pixels also join the static scene (else no view ever fills the rim a
         // silhouette leaves), at a low confidence so that clean observations win a voxel.
-        let pure_ok = |p: usize| cfg.pure_edges_static && pure[p] && !guard[p] && !water[p];
+        let side_ok = |p: usize| {
+            matches!(
+                (cfg.edge_fill, pure[p]),
+                (EdgeFill::BothSides, Some(_)) | (EdgeFill::FarSide, Some(EdgeSide::Far))
+            )
+        };
+        let pure_ok = |p: usize| side_ok(p) && !guard[p] && !water[p];
         for p in (0..w * h).filter(|&p| pure_ok(p)) {
             pts.extend_from_slice(&means_true[3 * p..3 * p + 3]);
             feats.extend_from_slice(&raw_of(p));
@@ -467,10 +507,12 @@ pub fn build(
             let targets: Vec<FitTarget<'_>> = observed
                 .iter()
                 .zip(&truth)
-                .map(|(obs, t)| FitTarget {
+                .zip(&static_px)
+                .map(|((obs, t), sp)| FitTarget {
                     observed: obs,
                     depth: &t.depth,
                     medium: &t.medium,
+                    static_pixels: Some(sp),
                 })
                 .collect();
             Some(fit_colours(&mut scene, &targets, fc)?)

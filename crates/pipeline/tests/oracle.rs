@@ -7,6 +7,7 @@
 use nemosplat_data::{synthesise, Layer, Overwrite, Preset, Sequence, SynthConfig};
 use nemosplat_pipeline::oracle::{reconstruct, score, OracleConfig};
 use nemosplat_pipeline::outputs::write;
+use nemosplat_scene::fit::{FitConfig, FitOrder};
 
 fn synth(dir: &std::path::Path, frames: usize) -> Sequence {
     let cfg = SynthConfig {
@@ -25,22 +26,31 @@ fn synth(dir: &std::path::Path, frames: usize) -> Sequence {
 fn single_frame_reproduces_the_recording() {
     let tmp = tempfile::tempdir().unwrap();
     let gt = synth(&tmp.path().join("gt"), 1);
-    let rec = reconstruct(
-        &gt,
-        &OracleConfig {
-            voxel_size: 0.002,
-            ..OracleConfig::default()
-        },
-    )
-    .unwrap();
-    let out = tmp.path().join("out");
-    write(&rec, &out, Overwrite::Refuse, |_, _| {}).unwrap();
-    let s = score(&Sequence::open(&out).unwrap(), &gt).unwrap();
-    eprintln!("{s:?}");
-    assert!(s.observed_psnr >= 35.0, "I_obs {:.2} dB", s.observed_psnr);
-    // Measured 48.3 dB here with the colour fit (32.1 dB with own-pixel colours); a broken
-    // unprojection or partition gives ~20.
-    assert!(s.clean_psnr >= 42.0, "J {:.2} dB", s.clean_psnr);
+    let fit = OracleConfig::default().colour_fit.unwrap();
+    // Measured: joint 48.3 dB (32.1 dB with own-pixel colours; a broken unprojection or
+    // partition gives ~20). Combined (the default) 35.8 dB: with a single view the static set
+    // cannot both stand alone at the silhouettes and leave them to the frame's own Gaussians.
+    for (order, min_j) in [(FitOrder::Joint, 42.0), (FitOrder::Combined, 35.0)] {
+        let rec = reconstruct(
+            &gt,
+            &OracleConfig {
+                voxel_size: 0.002,
+                colour_fit: Some(FitConfig { order, ..fit }),
+                ..OracleConfig::default()
+            },
+        )
+        .unwrap();
+        let out = tmp.path().join(format!("{order:?}"));
+        write(&rec, &out, Overwrite::Refuse, |_, _| {}).unwrap();
+        let s = score(&Sequence::open(&out).unwrap(), &gt).unwrap();
+        eprintln!("{order:?}: {s:?}");
+        assert!(
+            s.observed_psnr >= 35.0,
+            "{order:?}: I_obs {:.2} dB",
+            s.observed_psnr
+        );
+        assert!(s.clean_psnr >= min_j, "{order:?}: J {:.2} dB", s.clean_psnr);
+    }
 }
 
 #[test]
@@ -48,9 +58,14 @@ fn colour_fit_sharpens_a_multi_frame_scene() {
     let tmp = tempfile::tempdir().unwrap();
     let gt = synth(&tmp.path().join("gt"), 6);
     let mut scores = Vec::new();
+    let joint = OracleConfig::default().colour_fit.map(|f| FitConfig {
+        order: FitOrder::Joint,
+        ..f
+    });
     for (name, fit) in [
         ("own-pixel", None),
         ("fitted", OracleConfig::default().colour_fit),
+        ("joint", joint),
     ] {
         let rec = reconstruct(
             &gt,
@@ -84,6 +99,21 @@ fn colour_fit_sharpens_a_multi_frame_scene() {
         nb >= na - 0.5,
         "static novel views {nb:.2} dB fitted vs {na:.2} dB own-pixel"
     );
+    // The static-only term (the default, combined) against the frames alone (joint): the
+    // static set must stand on its own in novel views, at some cost to the frames (measured:
+    // novel 21.96 vs 21.23 dB, J 43.44 vs 46.04 dB on these 6 frames).
+    let c = &scores[2];
+    let nc = c.static_novel_psnr.unwrap();
+    assert!(
+        nb >= nc,
+        "static novel views {nb:.2} dB combined vs {nc:.2} dB joint"
+    );
+    assert!(
+        b.clean_psnr >= c.clean_psnr - 3.5,
+        "J {:.2} dB combined vs {:.2} dB joint",
+        b.clean_psnr,
+        c.clean_psnr
+    );
 }
 
 #[test]
@@ -116,4 +146,31 @@ fn every_output_is_written_and_reads_back() {
         "existing output refused"
     );
     assert!(Sequence::open(&out).is_ok(), "first output intact");
+}
+
+#[test]
+fn silhouette_pixels_are_told_apart_by_side() {
+    use nemosplat_pipeline::oracle::{depth_edges, pure_edges, EdgeSide};
+    // Columns 0-2 at 1 m, 3-5 at 2 m, one column between at 1.5 m (a blend of the two).
+    let (w, h) = (7, 3);
+    let row = [1.0f32, 1.0, 1.0, 1.5, 2.0, 2.0, 2.0];
+    let depth: Vec<f32> = (0..h).flat_map(|_| row).collect();
+    let water = vec![false; w * h];
+    let edges = depth_edges(&depth, w, h, 0.03);
+    let sides = pure_edges(&depth, &water, &edges, w, h, 0.03);
+    let got: Vec<Option<EdgeSide>> = sides[w..2 * w].to_vec();
+    assert_eq!(
+        got,
+        vec![
+            None,
+            None,
+            Some(EdgeSide::Near),
+            None,
+            Some(EdgeSide::Far),
+            None,
+            None
+        ],
+        "edges {:?}",
+        &edges[w..2 * w]
+    );
 }
