@@ -229,16 +229,26 @@ fn bad_input_is_an_error() {
     let t = targets(&truth, &obs, &depth, &stat);
     let e = fit_colours(&mut s, &t[..1], &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("1 targets"), "{e}");
-    let e = fit_colours(
-        &mut s,
-        &t,
-        &FitConfig {
-            relaxation: 2.5,
-            ..FitConfig::default()
-        },
-    )
-    .unwrap_err();
-    assert!(e.to_string().contains("relaxation"), "{e}");
+    let bad_configs = [
+        (
+            FitConfig {
+                relaxation: 2.5,
+                ..FitConfig::default()
+            },
+            "relaxation",
+        ),
+        (
+            FitConfig {
+                static_weight: 0.0,
+                ..FitConfig::default()
+            },
+            "static weight",
+        ),
+    ];
+    for (cfg, what) in bad_configs {
+        let e = fit_colours(&mut s, &t, &cfg).unwrap_err();
+        assert!(e.to_string().contains(what), "{e}");
+    }
     let short = vec![0.5f32; 10];
     let mut bad = t.clone();
     bad[0].observed = &short;
@@ -250,16 +260,6 @@ fn bad_input_is_an_error() {
     bad[0].observed = &nan;
     let e = fit_colours(&mut s, &bad, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("NaN"), "{e}");
-    let e = fit_colours(
-        &mut s,
-        &t,
-        &FitConfig {
-            static_weight: 0.0,
-            ..FitConfig::default()
-        },
-    )
-    .unwrap_err();
-    assert!(e.to_string().contains("static weight"), "{e}");
     let mut s3 = truth.clone();
     s3.static_set.sh_degree = 1;
     let e = fit_colours(&mut s3, &t, &FitConfig::default()).unwrap_err();
