@@ -6,7 +6,9 @@
 //! channels go through the same voxel fusion and activation as the network's. Then, by default,
 //! the colours are refitted to the recorded frames for that geometry (`nemosplat_scene::fit`,
 //! the optimum of the rendering loss a trained Gaussian head approaches): own-pixel colours
-//! re-render blurred, since every splat covers its neighbours' pixels too.
+//! re-render blurred, since every splat covers its neighbours' pixels too. The static set is
+//! also fitted alone against each frame's static pixels, so that it stands on its own in
+//! novel views (`FitOrder::Combined`).
 
 use crate::{PipelineError, Result};
 use nemosplat_data::{Layer, MaskKind, Sequence};
