@@ -70,6 +70,13 @@ pub struct ReconstructArgs {
     /// Gaussian size in pixels of footprint, in oracle mode.
     #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
+    /// Oracle mode: fraction of its depth by which a frame's own Gaussians move towards the
+    /// camera (they win the depth order in their frame against fused static ones).
+    #[arg(long, default_value_t = OracleConfig::default().frame_pull)]
+    pub frame_pull: f32,
+    /// Oracle mode: confidence (log-weight) taken off silhouette pixels in the static fusion.
+    #[arg(long, default_value_t = OracleConfig::default().edge_conf_penalty)]
+    pub edge_conf_penalty: f32,
     /// Oracle mode: steps of the colour fit (the colours that minimise the rendering loss for
     /// the oracle's geometry); 0 keeps each Gaussian's own pixel colour.
     #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().iterations)]
@@ -114,6 +121,8 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         voxel_size: a.voxel_size,
         voxel_sigma: a.voxel_sigma,
         footprint_px: a.footprint_px,
+        frame_pull: a.frame_pull,
+        edge_conf_penalty: a.edge_conf_penalty,
         edge_fill: match a.edge_fill {
             EdgeFillArg::Off => oracle::EdgeFill::Off,
             EdgeFillArg::FarSide => oracle::EdgeFill::FarSide,
