@@ -117,7 +117,8 @@ impl Default for FitConfig {
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct FitReport {
     /// The RMS residual (in the fit's [`FitSpace`]) over every pixel and channel, at each step's
-    /// extrapolated point and, last, at the result.
+    /// extrapolated point and, last, at the result; with [`FitOrder::Combined`] over both terms
+    /// (the static-only one weighted).
     pub rms: Vec<f64>,
     /// The same for the static-only stage of [`FitOrder::StaticFirst`] (over the static
     /// pixels; empty otherwise).
