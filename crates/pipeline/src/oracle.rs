@@ -449,13 +449,14 @@ pub fn build(
         }
         // Pure silhouette pixels also join the static scene (else no view ever fills the rim a
         // silhouette leaves), at a low confidence so that clean observations win a voxel.
-        let side_ok = |p: usize| {
-            matches!(
-                (cfg.edge_fill, pure[p]),
-                (EdgeFill::BothSides, Some(_)) | (EdgeFill::FarSide, Some(EdgeSide::Far))
-            )
+        let pure_ok = |p: usize| {
+            !guard[p]
+                && !water[p]
+                && matches!(
+                    (cfg.edge_fill, pure[p]),
+                    (EdgeFill::BothSides, Some(_)) | (EdgeFill::FarSide, Some(EdgeSide::Far))
+                )
         };
-        let pure_ok = |p: usize| side_ok(p) && !guard[p] && !water[p];
         for p in (0..w * h).filter(|&p| pure_ok(p)) {
             pts.extend_from_slice(&means_true[3 * p..3 * p + 3]);
             feats.extend_from_slice(&raw_of(p));
