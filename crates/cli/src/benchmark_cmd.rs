@@ -7,7 +7,12 @@
 //! | depth AbsRel after per-frame median scaling | predicted depth | a constant depth |
 //! | dynamic-mask IoU | predicted mask | no pixel dynamic |
 //! | novel views between frames, PSNR / SSIM / LPIPS | rendered `I_obs` | the nearest input frame |
-//! | restored J against the clean ground truth, PSNR | `clean/` | the raw input |
+//! | restored J against the clean ground truth, PSNR | `restored/` | the raw input |
+//! | rendered J_GS against the clean ground truth, PSNR | `clean/` | the raw input |
+//!
+//! Two restorations: `restored/` inverts the formation model on each recorded frame with the
+//! predicted medium and depth (the media head's work alone), `clean/` renders J from the
+//! Gaussians (the media head's and the Gaussian head's together).
 //!
 //! Depth and J are scored on ground-truth surface pixels (not open water: J is black there by
 //! definition, the raw frame shows water). Writes `benchmark.json` and `benchmark.md`.
@@ -68,6 +73,7 @@ pub struct SequenceBench {
     pub novel_ssim: Pair,
     pub novel_lpips: Pair,
     pub restored_psnr: Pair,
+    pub rendered_j_psnr: Pair,
 }
 
 fn f64v(v: &[f32]) -> Vec<f64> {
@@ -155,7 +161,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
     // Per frame: depth, masks, restoration.
     let (mut ar_m, mut ar_b, mut ar_n) = (0.0, 0.0, 0usize);
     let (mut inter, mut union) = (0usize, 0usize);
-    let (mut j_m, mut j_b) = (Vec::new(), Vec::new());
+    let (mut j_m, mut j_b, mut r_m) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..n {
         let water = gt
             .mask(MaskKind::Water, i)?
@@ -193,6 +199,10 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             &clean,
             &surface,
         ));
+        let restored = pred.rgb(Layer::Restored, i).with_context(|| {
+            format!("{name}: no restored/ frame {i} (reconstruct again with this version)")
+        })?;
+        r_m.push(masked_psnr(&restored.data, &clean, &surface));
     }
     // The IoU of two empty masks is 1 (nothing to find, nothing found), of "none" otherwise 0.
     let iou = crate::calibrate_cmd::iou((inter as u64, union as u64));
@@ -267,6 +277,11 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             higher_is_better: false,
         },
         restored_psnr: Pair {
+            model: mean(&r_m),
+            baseline: mean(&j_b),
+            higher_is_better: true,
+        },
+        rendered_j_psnr: Pair {
             model: mean(&j_m),
             baseline: mean(&j_b),
             higher_is_better: true,
@@ -274,7 +289,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
     })
 }
 
-fn pairs(s: &SequenceBench) -> [(&'static str, &Pair); 7] {
+fn pairs(s: &SequenceBench) -> [(&'static str, &Pair); 8] {
     [
         ("ATE RMSE, Sim(3) (vs identity poses)", &s.ate_rmse),
         (
@@ -289,6 +304,10 @@ fn pairs(s: &SequenceBench) -> [(&'static str, &Pair); 7] {
         ("novel views SSIM (vs nearest input frame)", &s.novel_ssim),
         ("novel views LPIPS (vs nearest input frame)", &s.novel_lpips),
         ("restored J PSNR dB (vs the raw input)", &s.restored_psnr),
+        (
+            "rendered J_GS PSNR dB (vs the raw input)",
+            &s.rendered_j_psnr,
+        ),
     ]
 }
 
@@ -502,6 +521,7 @@ mod tests {
             novel_ssim: p(true),
             novel_lpips: p(false),
             restored_psnr: p(true),
+            rendered_j_psnr: p(true),
         }
     }
 
@@ -530,6 +550,10 @@ mod tests {
         assert_eq!(
             row("novel views LPIPS"),
             "| novel views LPIPS | 1.000 / 0.250 | 0 of 1 |"
+        );
+        assert_eq!(
+            row("rendered J_GS PSNR dB"),
+            "| rendered J_GS PSNR dB | 1.000 / 0.250 | 1 of 1 |"
         );
         // An ablation that leaves a metric unchanged is a tie, not a loss.
         let same = ablation_table(&model, &[("same".into(), vec![bench("a", 1.0)])]);

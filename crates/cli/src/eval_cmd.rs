@@ -36,6 +36,8 @@ pub enum LayerArg {
     Clean,
     /// `static/`: the static scene without moving objects.
     Static,
+    /// `restored/`: the recorded frames with the water removed (a reconstruction's).
+    Restored,
 }
 
 impl LayerArg {
@@ -44,6 +46,7 @@ impl LayerArg {
             LayerArg::Images => Layer::Images,
             LayerArg::Clean => Layer::Clean,
             LayerArg::Static => Layer::Static,
+            LayerArg::Restored => Layer::Restored,
         }
     }
 }

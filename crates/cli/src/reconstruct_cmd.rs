@@ -88,6 +88,16 @@ pub struct ReconstructArgs {
     /// frames' static pixels, relative to the frames as recorded.
     #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().static_weight)]
     pub colour_fit_static_weight: f32,
+    /// Network mode: refine the dynamic probability on the frame's colour edges (guided filter)
+    /// before the threshold, or use the network's, resized.
+    #[arg(long, value_enum, default_value_t = MaskRefineArg::Guided)]
+    pub mask_refine: MaskRefineArg,
+    /// The refinement's window radius, as a fraction of the frame width.
+    #[arg(long, default_value_t = nemosplat_pipeline::network::NetworkConfig::default().mask_refine_radius)]
+    pub mask_refine_radius: f32,
+    /// The refinement's ridge (a colour variance; colours in [0, 1]).
+    #[arg(long, default_value_t = nemosplat_pipeline::network::NetworkConfig::default().mask_refine_eps)]
+    pub mask_refine_eps: f32,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -289,8 +299,29 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
             PartitionArg::AllStatic => network::Partition::AllStatic,
         },
         tau: a.tau.unwrap_or(cfg.fusion.tau),
+        mask_refine: match a.mask_refine {
+            MaskRefineArg::Off => nemosplat_pipeline::refine::MaskRefine::Off,
+            MaskRefineArg::Guided => nemosplat_pipeline::refine::MaskRefine::Guided,
+        },
+        mask_refine_radius: a.mask_refine_radius,
+        mask_refine_eps: a.mask_refine_eps,
         ..NetworkConfig::default()
     };
+    if !(a.mask_refine_radius.is_finite()
+        && a.mask_refine_radius > 0.0
+        && a.mask_refine_radius <= 1.0)
+    {
+        bail!(
+            "--mask-refine-radius {} must be in (0, 1] (a fraction of the frame width)",
+            a.mask_refine_radius
+        );
+    }
+    if !(a.mask_refine_eps.is_finite() && a.mask_refine_eps > 0.0) {
+        bail!(
+            "--mask-refine-eps {} must be positive and finite",
+            a.mask_refine_eps
+        );
+    }
     nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
         Some(_) => "--tau".to_string(),
         None => format!(
@@ -331,6 +362,13 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
+}
+
+/// `refine::MaskRefine` on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MaskRefineArg {
+    Off,
+    Guided,
 }
 
 /// The static / dynamic split of network mode.

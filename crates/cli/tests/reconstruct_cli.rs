@@ -24,6 +24,36 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// `restored/` is the recorded frame through the inverse formation model with the written
+/// depth and medium (to the 8-bit step), black on predicted open water.
+fn restored_inverts_the_formation_model(pred: &Path, gt: &Path) {
+    use nemosplat_data::{Layer, MaskKind, Sequence};
+    let (p, g) = (Sequence::open(pred).unwrap(), Sequence::open(gt).unwrap());
+    for i in [0, p.len() - 1] {
+        let input = g.rgb(Layer::Images, i).unwrap().data;
+        let depth = p.depth(i).unwrap().unwrap();
+        let medium = p.medium(i).unwrap().unwrap();
+        let water = p.mask(MaskKind::Water, i).unwrap().unwrap();
+        let want = nemosplat_medium::restore(&input, &depth, &medium, 0.05).unwrap();
+        let got = p.rgb(Layer::Restored, i).unwrap().data;
+        let mut worst = 0.0f32;
+        for (px, &wt) in water.iter().enumerate() {
+            for c in 0..3 {
+                let w = if wt {
+                    0.0
+                } else {
+                    want[3 * px + c].clamp(0.0, 1.0)
+                };
+                worst = worst.max((got[3 * px + c] - w).abs());
+            }
+        }
+        assert!(
+            worst <= 0.5 / 255.0 + 1e-4,
+            "frame {i}: restored off by {worst}"
+        );
+    }
+}
+
 #[test]
 fn network_and_oracle_reconstructions_run_end_to_end() {
     let tmp = tempfile::tempdir().unwrap();
@@ -52,6 +82,7 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         assert!(net.join(o.as_str().unwrap()).exists(), "{o} written");
     }
     assert_eq!(summary["provenance"]["mode"], "network", "provenance");
+    restored_inverts_the_formation_model(&net, &gt);
     let md = ok(&[
         "eval",
         "--pred",
@@ -88,6 +119,20 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
     assert_eq!(
         summary["provenance"]["prompt_text"], "fish",
         "prompt recorded"
+    );
+    let outputs: Vec<&str> = summary["summary"]["outputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o.as_str().unwrap())
+        .collect();
+    for o in ["masks/dynamic_base_prob/", "masks/semantic_prob/"] {
+        assert!(outputs.contains(&o), "{o} listed with a prompt");
+        assert!(prompted.join(o).join("000003.png").exists(), "{o} written");
+    }
+    assert!(
+        !net.join("masks/semantic_prob").exists(),
+        "no semantic map without a prompt"
     );
 
     let orc = tmp.path().join("oracle");
@@ -153,4 +198,22 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         "a bad --tau is named: {err}"
     );
     assert!(!bad.exists(), "no output for a bad threshold");
+    for (flag, v) in [("--mask-refine-radius", "0"), ("--mask-refine-eps", "0")] {
+        let o = run(&[
+            "reconstruct",
+            &s(&gt),
+            "--model",
+            "tiny",
+            flag,
+            v,
+            "--out",
+            &s(&bad),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(flag),
+            "a bad {flag} is named: {err}"
+        );
+        assert!(!bad.exists(), "no output for a bad {flag}");
+    }
 }

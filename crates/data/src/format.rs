@@ -37,6 +37,10 @@ pub enum Layer {
     Clean,
     /// `static/`: `J` of the static scene alone (dynamic objects removed), for novel views.
     Static,
+    /// `restored/` (reconstructions only): each recorded frame with the water removed by
+    /// inverting the formation model with the predicted medium and depth, pixel by pixel; where
+    /// `clean/` is `J` rendered from the Gaussians, this keeps the camera's sharpness.
+    Restored,
 }
 
 impl Layer {
@@ -46,9 +50,10 @@ impl Layer {
             Layer::Images => "images",
             Layer::Clean => "clean",
             Layer::Static => "static",
+            Layer::Restored => "restored",
         }
     }
-    /// Every layer.
+    /// The layers every sequence of the format has (`restored/` is a reconstruction's extra).
     pub const ALL: [Layer; 3] = [Layer::Images, Layer::Clean, Layer::Static];
 }
 
@@ -78,6 +83,10 @@ pub const CLASS_DIR: &str = "masks/class";
 pub const DYNAMIC_ALPHA_DIR: &str = "masks/dynamic_alpha";
 /// A prediction's dynamic probability (before the threshold that gives `masks/dynamic`).
 pub const DYNAMIC_PROB_DIR: &str = "masks/dynamic_prob";
+/// With a text prompt, the disentangler's own probability `P_dyn` (before the fusion).
+pub const DYNAMIC_BASE_PROB_DIR: &str = "masks/dynamic_base_prob";
+/// With a text prompt, the semantic prior `P_sem` (the pixel embedding against the prompt's).
+pub const SEMANTIC_PROB_DIR: &str = "masks/semantic_prob";
 /// Folder of the depth maps (`NAME.png` 16-bit and `NAME.safetensors` float32).
 pub const DEPTH_DIR: &str = "depth";
 /// Folder of optional per-pixel media (`NAME.safetensors`: `beta_d`, `beta_b` `[H, W, 3]`,
@@ -409,6 +418,18 @@ impl Sequence {
         self.unit_map(DYNAMIC_PROB_DIR, i)
     }
 
+    /// A prompted prediction's fusion inputs `(P_dyn, P_sem)` for frame `i` (each `[H, W]` in
+    /// [0, 1], 8-bit steps); `None` when the reconstruction had no prompt.
+    pub fn prompt_maps(&self, i: usize) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
+        match (
+            self.unit_map(DYNAMIC_BASE_PROB_DIR, i)?,
+            self.unit_map(SEMANTIC_PROB_DIR, i)?,
+        ) {
+            (Some(b), Some(s)) => Ok(Some((b, s))),
+            _ => Ok(None),
+        }
+    }
+
     /// Class-index map of frame `i` (`[H, W]`); `None` when absent.
     pub fn class_map(&self, i: usize) -> Result<Option<Vec<u8>>> {
         self.check_index(i)?;
@@ -683,6 +704,17 @@ impl SequenceWriter {
         let (w, h) = self.size();
         let v: Vec<u8> = prob.iter().map(|&a| io::quantize_u8(a)).collect();
         io::write_gray_png(&self.path(DYNAMIC_PROB_DIR, name, "png"), &v, w, h)
+    }
+
+    /// Writes a prompted prediction's fusion inputs `P_dyn` and `P_sem` (`[H, W]` in [0, 1],
+    /// 8 bits each).
+    pub fn write_prompt_maps(&self, name: &str, p_dyn: &[f32], p_sem: &[f32]) -> Result<()> {
+        let (w, h) = self.size();
+        for (dir, v) in [(DYNAMIC_BASE_PROB_DIR, p_dyn), (SEMANTIC_PROB_DIR, p_sem)] {
+            let q: Vec<u8> = v.iter().map(|&a| io::quantize_u8(a)).collect();
+            io::write_gray_png(&self.path(dir, name, "png"), &q, w, h)?;
+        }
+        Ok(())
     }
 
     /// Writes a per-pixel medium.

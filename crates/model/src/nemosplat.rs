@@ -171,6 +171,9 @@ pub struct FrameOutput {
     pub depth_conf: Vec<f32>,
     /// `[h, w]` after the prompt fusion (or `P_dyn` without a prompt).
     pub dynamic_prob: Vec<f32>,
+    /// With a prompt, the fusion's two inputs `(P_dyn, P_sem)`, each `[h, w]`: what the
+    /// fusion constants are calibrated on.
+    pub prompt_maps: Option<(Vec<f32>, Vec<f32>)>,
     pub water_prob: Vec<f32>,
     /// `[C, h, w]` raw Gaussian channels (C = 84 for SH degree 4).
     pub raw_gaussians: Vec<f32>,
@@ -279,6 +282,7 @@ impl NemoSplatNet {
         };
         let dynamic_prob =
             crate::disentangler::fuse_logits(&p_dyn, p_sem.as_deref(), &self.config.fusion);
+        let prompt_maps = p_sem.map(|s| (p_dyn, s));
         let pe = vec1(g.pose_enc()?)?;
         let pose_enc: [f32; 9] = pe
             .as_slice()
@@ -299,6 +303,7 @@ impl NemoSplatNet {
             depth: vec1(&g.depth)?,
             depth_conf: vec1(&g.depth_conf)?,
             dynamic_prob,
+            prompt_maps,
             water_prob: vec1(&dis.water_prob)?,
             raw_gaussians: vec1(&raw)?,
             beta_d,

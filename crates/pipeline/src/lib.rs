@@ -9,6 +9,7 @@
 pub mod network;
 pub mod oracle;
 pub mod outputs;
+pub mod refine;
 
 /// Errors of the pipeline.
 #[derive(Debug, thiserror::Error)]

@@ -6,6 +6,7 @@
 //! Outputs are resampled to the original frame size.
 
 use crate::outputs::{FrameMaps, FramePrediction, MapsStore, Reconstruction, SpillDir};
+use crate::refine::{guided_filter, MaskRefine};
 use crate::{PipelineError, Result};
 use candle_core::{Device, Tensor};
 use nemosplat_data::format::Intrinsics;
@@ -41,6 +42,23 @@ pub struct NetworkConfig {
     /// How Gaussians are split into the static scene and the per-frame dynamic sets.
     #[serde(default)]
     pub partition: Partition,
+    /// Edge-aware refinement of the dynamic probability before the threshold ([`crate::refine`]).
+    #[serde(default)]
+    pub mask_refine: MaskRefine,
+    /// The refinement's window radius as a fraction of the frame width (0.1: 32 px at 320).
+    #[serde(default = "default_refine_radius")]
+    pub mask_refine_radius: f32,
+    /// The refinement's ridge `eps` (colour variance, colours in [0, 1]).
+    #[serde(default = "default_refine_eps")]
+    pub mask_refine_eps: f32,
+}
+
+fn default_refine_radius() -> f32 {
+    0.1
+}
+
+fn default_refine_eps() -> f32 {
+    1e-5
 }
 
 /// The static / dynamic split (paper, Problem Formulation), or its ablation.
@@ -65,6 +83,9 @@ impl Default for NetworkConfig {
             max_frames: None,
             water_depth_rel: 30.0,
             partition: Partition::Disentangler,
+            mask_refine: MaskRefine::Guided,
+            mask_refine_radius: default_refine_radius(),
+            mask_refine_eps: default_refine_eps(),
         }
     }
 }
@@ -180,8 +201,24 @@ pub fn reconstruct(
                 WaterModel::Physical => water.clone(),
                 WaterModel::Baked => vec![false; water.len()],
             };
+            // P_final at the frame's size, refined on the frame's edges; the partition uses the
+            // same probability at the network's size.
+            let dyn_prob = {
+                let up = resample(&out.dynamic_prob, h, w, 1, hh, ww)?;
+                match cfg.mask_refine {
+                    MaskRefine::Off => up,
+                    MaskRefine::Guided => {
+                        let r = ((cfg.mask_refine_radius * ww as f32).round() as usize).max(1);
+                        guided_filter(&f.rgb.data, &up, ww, hh, r, cfg.mask_refine_eps)?
+                    }
+                }
+            };
+            let p_partition = match cfg.mask_refine {
+                MaskRefine::Off => out.dynamic_prob.clone(),
+                MaskRefine::Guided => resample(&dyn_prob, hh, ww, 1, h, w)?,
+            };
             let r = match cfg.partition {
-                Partition::Disentangler => roles(&out.dynamic_prob, &carries, cfg.tau)?,
+                Partition::Disentangler => roles(&p_partition, &carries, cfg.tau)?,
                 Partition::AllStatic => roles(&vec![0.0; out.dynamic_prob.len()], &carries, cfg.tau)?,
             };
             if voxel.is_none() {
@@ -210,7 +247,10 @@ pub fn reconstruct(
             // Per-frame maps at the original size.
             let depth = resample(&out.depth, h, w, 1, hh, ww)?;
             let conf = resample(&out.depth_conf, h, w, 1, hh, ww)?;
-            let dyn_prob = resample(&out.dynamic_prob, h, w, 1, hh, ww)?;
+            let prompt_maps = match &out.prompt_maps {
+                Some((b, s)) => Some((resample(b, h, w, 1, hh, ww)?, resample(s, h, w, 1, hh, ww)?)),
+                None => None,
+            };
             let water_o: Vec<bool> = resample(&out.water_prob, h, w, 1, hh, ww)?.iter().map(|&p| p >= 0.5).collect();
             let medium = Medium {
                 width: ww,
@@ -237,13 +277,26 @@ pub fn reconstruct(
             .to_camera();
             // The maps wait on disk for the rendering at the end: memory does not grow with
             // the video.
+            // The recorded frame restored pixel by pixel (paper, Eq. underwater_formation inverted):
+            // sharp where `clean/`, rendered from per-pixel Gaussians, is as blurred as they are.
+            let mut restored = nemosplat_medium::restore(&f.rgb.data, &depth, &medium, nemosplat_medium::DEFAULT_T_MIN)?;
+            for (p, &wt) in water_o.iter().enumerate() {
+                let px = &mut restored[3 * p..3 * p + 3];
+                if wt {
+                    px.fill(0.0);
+                } else {
+                    px.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+                }
+            }
             let b_inf = medium.b_inf;
             let maps = FrameMaps {
                 depth,
                 confidence: Some(conf),
                 dynamic_prob: dyn_prob,
+                prompt_maps,
                 water: water_o,
                 medium,
+                restored: Some(restored),
             };
             let store = MapsStore::spill(&maps, &spill.0.join(format!("{:06}.safetensors", frames.len())))?;
             scene_frames.push(SceneFrame { camera, stamp: f.stamp, medium: None });

@@ -488,8 +488,10 @@ pub fn build(
                 .iter()
                 .map(|&m| if m { 1.0 } else { 0.0 })
                 .collect(),
+            prompt_maps: None,
             water,
             medium,
+            restored: None,
         });
     }
     let static_set = if conf.is_empty() {

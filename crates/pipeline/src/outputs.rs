@@ -27,9 +27,14 @@ pub struct FrameMaps {
     pub confidence: Option<Vec<f32>>,
     /// `[H, W]` in [0, 1].
     pub dynamic_prob: Vec<f32>,
+    /// With a prompt, the fusion's inputs `(P_dyn, P_sem)`, each `[H, W]` in [0, 1].
+    pub prompt_maps: Option<(Vec<f32>, Vec<f32>)>,
     /// `[H, W]` true on open water.
     pub water: Vec<bool>,
     pub medium: Medium,
+    /// `[H, W, 3]`: the recorded frame with the water removed (formation model inverted with
+    /// `medium` and `depth`; black on open water), when the input frame was at hand.
+    pub restored: Option<Vec<f32>>,
 }
 
 /// Where a frame's maps are kept until the frames are rendered at the end: in memory (oracle
@@ -56,6 +61,14 @@ impl MapsStore {
         } else {
             0.0
         }];
+        let has_prompt = [if maps.prompt_maps.is_some() {
+            1.0f32
+        } else {
+            0.0
+        }];
+        let (base, sem) = maps.prompt_maps.clone().unwrap_or_default();
+        let restored = maps.restored.clone().unwrap_or_default();
+        let has_restored = [if maps.restored.is_some() { 1.0f32 } else { 0.0 }];
         write_f32_safetensors(
             path,
             &[
@@ -63,7 +76,12 @@ impl MapsStore {
                 ("confidence", vec![conf.len()], &conf),
                 ("has_confidence", vec![1], &has),
                 ("dynamic_prob", vec![h, w], &maps.dynamic_prob),
+                ("has_prompt", vec![1], &has_prompt),
+                ("dynamic_base_prob", vec![base.len()], &base),
+                ("semantic_prob", vec![sem.len()], &sem),
                 ("water", vec![h, w], &water),
+                ("has_restored", vec![1], &has_restored),
+                ("restored", vec![restored.len()], &restored),
                 ("beta_d", vec![h, w, 3], &maps.medium.beta_d),
                 ("beta_b", vec![h, w, 3], &maps.medium.beta_b),
                 ("b_inf", vec![3], &maps.medium.b_inf),
@@ -88,6 +106,14 @@ impl MapsStore {
                         None
                     },
                     dynamic_prob: r("dynamic_prob", &[h, w])?,
+                    prompt_maps: if r("has_prompt", &[1])?[0] > 0.5 {
+                        Some((
+                            r("dynamic_base_prob", &[h * w])?,
+                            r("semantic_prob", &[h * w])?,
+                        ))
+                    } else {
+                        None
+                    },
                     water: r("water", &[h, w])?.iter().map(|&v| v > 0.5).collect(),
                     medium: Medium {
                         width: w,
@@ -95,6 +121,11 @@ impl MapsStore {
                         beta_d: r("beta_d", &[h, w, 3])?,
                         beta_b: r("beta_b", &[h, w, 3])?,
                         b_inf: [b[0], b[1], b[2]],
+                    },
+                    restored: if r("has_restored", &[1])?[0] > 0.5 {
+                        Some(r("restored", &[h * w * 3])?)
+                    } else {
+                        None
                     },
                 })
             }
@@ -253,6 +284,9 @@ pub fn write(
             None,
         )?;
         writer.write_rgb(Layer::Static, &name, &st.clean)?;
+        if let Some(j) = &m.restored {
+            writer.write_rgb(Layer::Restored, &name, j)?;
+        }
         writer.write_depth(&name, &m.depth, Some(&m.water))?;
         if let Some(c) = &m.confidence {
             write_f32_safetensors(
@@ -263,6 +297,9 @@ pub fn write(
         let dm: Vec<bool> = m.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
         writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
         writer.write_dynamic_prob(&name, &m.dynamic_prob)?;
+        if let Some((base, sem)) = &m.prompt_maps {
+            writer.write_prompt_maps(&name, base, sem)?;
+        }
         writer.write_mask(MaskKind::Water, &name, &m.water)?;
         writer.write_medium(&name, &m.medium)?;
         let mean3 = |v: &[f32]| {
@@ -421,6 +458,23 @@ pub fn write(
             .is_dir()
             .then(|| "confidence/".to_string()),
     )
+    .chain(
+        dir.join("restored")
+            .is_dir()
+            .then(|| "restored/".to_string()),
+    )
+    .chain(
+        dir.join("masks/semantic_prob")
+            .is_dir()
+            .then(|| {
+                [
+                    "masks/dynamic_base_prob/".to_string(),
+                    "masks/semantic_prob/".to_string(),
+                ]
+            })
+            .into_iter()
+            .flatten(),
+    )
     .chain((!rec.novel_views.is_empty()).then(|| "heldout/".to_string()))
     .collect();
     let summary = Summary {
@@ -443,7 +497,7 @@ pub fn write(
         "# Reconstruction `{}`\n\n{} frames at {}x{}; {} static Gaussians, {:.0} dynamic per frame on average; {} novel views.\n\n",
         rec.name, summary.frames, w, h, ns, summary.dynamic_gaussians_mean, summary.novel_views
     );
-    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, restored J, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
+    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, rendered J_GS, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
     for (p, s) in &timings {
         md.push_str(&format!("| {p} | {s:.2} |\n"));
     }
