@@ -22,6 +22,74 @@ pub enum BenchCommand {
     Scene(BenchSceneArgs),
     /// The geometry estimator (random weights): time per frame and memory.
     Model(crate::bench_model::BenchModelArgs),
+    /// The guided-filter mask refinement of `reconstruct`, per frame.
+    Refine(BenchRefineArgs),
+}
+
+/// Arguments of `nemosplat bench refine`.
+#[derive(Debug, Args)]
+pub struct BenchRefineArgs {
+    /// Frame sizes WxH.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "320x240,1280x720,1920x1080"
+    )]
+    pub sizes: Vec<String>,
+    /// Window radius as a fraction of the width (reconstruct's default).
+    #[arg(long, default_value_t = 0.1)]
+    pub radius: f32,
+    /// Timed repetitions per size (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+}
+
+/// `nemosplat bench refine`: median time and peak heap of the guided filter on a random frame
+/// and probability, and, at sizes up to 320x240, of the direct-sum reference it is tested
+/// against.
+fn bench_refine(a: &BenchRefineArgs) -> Result<()> {
+    use nemosplat_pipeline::refine::{guided_filter, guided_filter_reference};
+    println!(
+        "nemosplat bench refine: guided filter (colour guide), radius {} of the width, eps 1e-5; {} timed runs per size (median), {} rayon threads",
+        a.radius,
+        a.repeats,
+        rayon::current_num_threads()
+    );
+    println!();
+    println!("| frame | radius px | fast ms | peak heap MiB | bytes / pixel | reference ms |");
+    println!("|---|---:|---:|---:|---:|---:|");
+    for size in &a.sizes {
+        let (w, h) = parse_size(size)?;
+        let r = ((a.radius * w as f32).round() as usize).max(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let guide: Vec<f32> = (0..w * h * 3).map(|_| rng.gen::<f32>()).collect();
+        let p: Vec<f32> = (0..w * h).map(|_| rng.gen::<f32>()).collect();
+        guided_filter(&guide, &p, w, h, r, 1e-5)?;
+        let mut t = Vec::new();
+        let before = alloc::current();
+        alloc::reset_peak();
+        for _ in 0..a.repeats {
+            let t0 = Instant::now();
+            let q = guided_filter(&guide, &p, w, h, r, 1e-5)?;
+            t.push(t0.elapsed().as_secs_f64() * 1e3);
+            drop(q);
+        }
+        let peak = alloc::peak().saturating_sub(before);
+        let reference = if w * h <= 320 * 240 {
+            let t0 = Instant::now();
+            guided_filter_reference(&guide, &p, w, h, r, 1e-5)?;
+            format!("{:.0}", t0.elapsed().as_secs_f64() * 1e3)
+        } else {
+            "-".into()
+        };
+        println!(
+            "| {w}x{h} | {r} | {:.1} | {:.1} | {:.0} | {reference} |",
+            median(t),
+            peak as f64 / (1024.0 * 1024.0),
+            peak as f64 / (w * h) as f64
+        );
+    }
+    Ok(())
 }
 
 /// Arguments of `nemosplat bench scene`.
@@ -162,6 +230,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Render(a) => a,
         BenchCommand::Scene(s) => return write_scene(s),
         BenchCommand::Model(m) => return crate::bench_model::run(m),
+        BenchCommand::Refine(r) => return bench_refine(r),
     };
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();

@@ -36,7 +36,8 @@ pub enum LayerArg {
     Clean,
     /// `static/`: the static scene without moving objects.
     Static,
-    /// `restored/`: the recorded frames with the water removed (a reconstruction's).
+    /// `restored/`: the recorded frames with the water removed (a reconstruction's), against
+    /// the ground truth's `clean/`.
     Restored,
 }
 
@@ -221,8 +222,13 @@ fn score_sequence(
         },
     };
     let layer = a.layer.layer();
+    // A restoration is scored against the water-free truth.
+    let gt_layer = match layer {
+        Layer::Restored => Layer::Clean,
+        l => l,
+    };
     let mut images = Vec::new();
-    if gs.has_layer(layer) {
+    if gs.has_layer(gt_layer) {
         for (i, f) in gs.meta.frames.iter().enumerate() {
             let j = ps
                 .meta
@@ -236,7 +242,7 @@ fn score_sequence(
                         f.name
                     )
                 })?;
-            let g = gs.rgb(layer, i)?;
+            let g = gs.rgb(gt_layer, i)?;
             let p = ps.rgb(layer, j)?;
             if (p.width, p.height) != (g.width, g.height) {
                 bail!(

@@ -100,6 +100,23 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         md.contains("| Metrics |"),
         "eval reads the reconstruction: {md}"
     );
+    // The restored frames are scored against the clean truth.
+    let md = ok(&[
+        "eval",
+        "--pred",
+        &s(&net),
+        "--gt",
+        &s(&gt),
+        "--lpips",
+        "none",
+        "--split",
+        "frames",
+        "--layer",
+        "restored",
+        "--out",
+        &s(&tmp.path().join("e_restored")),
+    ]);
+    assert!(md.contains("PSNR"), "eval scores restored/: {md}");
 
     let prompted = tmp.path().join("prompted");
     let msg = ok(&[

@@ -9,11 +9,13 @@
 //! output keeps the probability's layout but follows the colour edges of the frame. It is not
 //! learned; its two constants were chosen on the validation sequences (`models/small/README.md`).
 //!
-//! [`guided_filter`] uses integral images (`O(1)` per pixel whatever `r`); [`guided_filter_reference`]
+//! [`guided_filter`] uses integral images (`O(1)` per pixel whatever `r`; about 80 bytes a pixel
+//! at its peak); [`guided_filter_reference`]
 //! sums every window directly, for the tests. Windows are clipped at the border and normalised
 //! by the number of pixels inside, as in the paper's box filter.
 
 use crate::{PipelineError, Result};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// How `P_final` is refined before the threshold.
@@ -32,32 +34,28 @@ fn span(i: usize, r: usize, n: usize) -> (usize, usize) {
     (i.saturating_sub(r), (i + r).min(n - 1))
 }
 
-/// Window means of every channel of `x: [H, W, C]` (clipped windows), through one integral
-/// image in f64.
-fn box_mean(x: &[f64], w: usize, h: usize, c: usize, r: usize) -> Vec<f64> {
-    let (iw, ih) = (w + 1, h + 1);
-    let mut s = vec![0.0f64; iw * ih * c];
+/// Window means of `x(q)` over the clipped `(2r+1)^2` windows of a `w x h` image, through an
+/// integral image in f64 (exact sums), stored as f32: one channel at a time keeps the memory at
+/// 12 bytes a pixel above the outputs.
+fn box_mean(x: impl Fn(usize) -> f64, w: usize, h: usize, r: usize) -> Vec<f32> {
+    let iw = w + 1;
+    let mut s = vec![0.0f64; iw * (h + 1)];
     for y in 0..h {
+        let mut row = 0.0f64;
         for xx in 0..w {
-            for k in 0..c {
-                let v = x[(y * w + xx) * c + k];
-                s[((y + 1) * iw + xx + 1) * c + k] =
-                    v + s[(y * iw + xx + 1) * c + k] + s[((y + 1) * iw + xx) * c + k]
-                        - s[(y * iw + xx) * c + k];
-            }
+            row += x(y * w + xx);
+            s[(y + 1) * iw + xx + 1] = s[y * iw + xx + 1] + row;
         }
     }
-    let mut out = vec![0.0f64; w * h * c];
+    let mut out = vec![0.0f32; w * h];
     for y in 0..h {
         let (y0, y1) = span(y, r, h);
         for xx in 0..w {
             let (x0, x1) = span(xx, r, w);
             let n = ((y1 - y0 + 1) * (x1 - x0 + 1)) as f64;
-            for k in 0..c {
-                let at = |yy: usize, xq: usize| s[(yy * iw + xq) * c + k];
-                out[(y * w + xx) * c + k] =
-                    (at(y1 + 1, x1 + 1) - at(y0, x1 + 1) - at(y1 + 1, x0) + at(y0, x0)) / n;
-            }
+            let sum = s[(y1 + 1) * iw + x1 + 1] - s[y0 * iw + x1 + 1] - s[(y1 + 1) * iw + x0]
+                + s[y0 * iw + x0];
+            out[y * w + xx] = (sum / n) as f32;
         }
     }
     out
@@ -142,47 +140,50 @@ pub fn guided_filter(
 ) -> Result<Vec<f32>> {
     check(guide, p, w, h, eps)?;
     let n = w * h;
-    // Channels: I (3), p, I p (3), I I^T (6 unique).
-    let mut x = vec![0.0f64; n * 13];
-    for q in 0..n {
-        let i = [0, 1, 2].map(|k| guide[3 * q + k] as f64);
-        let pv = p[q] as f64;
-        let o = &mut x[13 * q..13 * q + 13];
-        o[..3].copy_from_slice(&i);
-        o[3] = pv;
-        for k in 0..3 {
-            o[4 + k] = i[k] * pv;
-        }
-        o[7..13].copy_from_slice(&[
-            i[0] * i[0],
-            i[0] * i[1],
-            i[0] * i[2],
-            i[1] * i[1],
-            i[1] * i[2],
-            i[2] * i[2],
-        ]);
-    }
-    let m = box_mean(&x, w, h, 13, r);
-    let mut ab = vec![0.0f64; n * 4];
-    for q in 0..n {
-        let o = &m[13 * q..13 * q + 13];
+    let g = |q: usize, k: usize| guide[3 * q + k] as f64;
+    let pv = |q: usize| p[q] as f64;
+    // Window means of I (3), p, I p (3) and the 6 distinct products I_u I_v, a channel per
+    // task.
+    const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+    let mut means: Vec<Vec<f32>> = (0..13)
+        .into_par_iter()
+        .map(|c| match c {
+            0..=2 => box_mean(|q| g(q, c), w, h, r),
+            3 => box_mean(pv, w, h, r),
+            4..=6 => box_mean(|q| g(q, c - 4) * pv(q), w, h, r),
+            _ => {
+                let (u, v) = PAIRS[c - 7];
+                box_mean(|q| g(q, u) * g(q, v), w, h, r)
+            }
+        })
+        .collect();
+    let mii = means.split_off(7);
+    let mip = means.split_off(4);
+    let mp = means.split_off(3).remove(0);
+    let mi = means;
+    // The windows' linear models, a (3) and b, then their window means.
+    let mut ab = vec![[0.0f32; 4]; n];
+    for (q, o) in ab.iter_mut().enumerate() {
         let (a, b) = coefficients(
-            [o[0], o[1], o[2]],
-            o[3],
-            [o[4], o[5], o[6]],
-            [o[7], o[8], o[9], o[10], o[11], o[12]],
+            [0, 1, 2].map(|k| mi[k][q] as f64),
+            mp[q] as f64,
+            [0, 1, 2].map(|k| mip[k][q] as f64),
+            [0, 1, 2, 3, 4, 5].map(|k| mii[k][q] as f64),
             eps as f64,
         );
-        ab[4 * q..4 * q + 4].copy_from_slice(&[a[0], a[1], a[2], b]);
+        *o = [a[0] as f32, a[1] as f32, a[2] as f32, b as f32];
     }
-    let mab = box_mean(&ab, w, h, 4, r);
+    drop((mi, mp, mip, mii));
+    let mab: Vec<Vec<f32>> = (0..4)
+        .into_par_iter()
+        .map(|k| box_mean(|q| ab[q][k] as f64, w, h, r))
+        .collect();
     Ok((0..n)
         .map(|q| {
-            let o = &mab[4 * q..4 * q + 4];
-            let v = o[0] * guide[3 * q] as f64
-                + o[1] * guide[3 * q + 1] as f64
-                + o[2] * guide[3 * q + 2] as f64
-                + o[3];
+            let v = mab[0][q] as f64 * g(q, 0)
+                + mab[1][q] as f64 * g(q, 1)
+                + mab[2][q] as f64 * g(q, 2)
+                + mab[3][q] as f64;
             v.clamp(0.0, 1.0) as f32
         })
         .collect())
