@@ -83,40 +83,28 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
     }
     assert_eq!(summary["provenance"]["mode"], "network", "provenance");
     restored_inverts_the_formation_model(&net, &gt);
-    let md = ok(&[
-        "eval",
-        "--pred",
-        &s(&net),
-        "--gt",
-        &s(&gt),
-        "--lpips",
-        "none",
-        "--split",
-        "frames",
-        "--out",
-        &s(&tmp.path().join("e")),
-    ]);
-    assert!(
-        md.contains("| Metrics |"),
-        "eval reads the reconstruction: {md}"
-    );
-    // The restored frames are scored against the clean truth.
-    let md = ok(&[
-        "eval",
-        "--pred",
-        &s(&net),
-        "--gt",
-        &s(&gt),
-        "--lpips",
-        "none",
-        "--split",
-        "frames",
-        "--layer",
-        "restored",
-        "--out",
-        &s(&tmp.path().join("e_restored")),
-    ]);
-    assert!(md.contains("PSNR"), "eval scores restored/: {md}");
+    // The re-rendered frames, and the restored ones against the clean truth.
+    for layer in ["images", "restored"] {
+        let md = ok(&[
+            "eval",
+            "--pred",
+            &s(&net),
+            "--gt",
+            &s(&gt),
+            "--lpips",
+            "none",
+            "--split",
+            "frames",
+            "--layer",
+            layer,
+            "--out",
+            &s(&tmp.path().join(format!("e_{layer}"))),
+        ]);
+        assert!(
+            md.contains("| Metrics |") && md.contains("PSNR"),
+            "eval reads the reconstruction's {layer}/: {md}"
+        );
+    }
 
     let prompted = tmp.path().join("prompted");
     let msg = ok(&[
