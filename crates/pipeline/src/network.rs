@@ -275,8 +275,6 @@ pub fn reconstruct(
                 far: 1e10,
             }
             .to_camera();
-            // The maps wait on disk for the rendering at the end: memory does not grow with
-            // the video.
             // The recorded frame restored pixel by pixel (paper, Eq. underwater_formation inverted):
             // sharp where `clean/`, rendered from per-pixel Gaussians, is as blurred as they are.
             let mut restored = nemosplat_medium::restore(&f.rgb.data, &depth, &medium, nemosplat_medium::DEFAULT_T_MIN)?;
@@ -288,6 +286,8 @@ pub fn reconstruct(
                     px.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
                 }
             }
+            // The maps wait on disk for the rendering at the end: memory does not grow with
+            // the video.
             let b_inf = medium.b_inf;
             let maps = FrameMaps {
                 depth,
