@@ -114,6 +114,8 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         "tiny",
         "--prompt",
         "fish",
+        "--mask-refine",
+        "off",
         "--out",
         &s(&prompted),
     ]);
@@ -138,6 +140,24 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
     assert!(
         !net.join("masks/semantic_prob").exists(),
         "no semantic map without a prompt"
+    );
+    // Unrefined, the written probability is the paper's fusion of the two written inputs (to
+    // the 8-bit steps; away from 0 and 1, where the log-odds amplify them).
+    let seq = nemosplat_data::Sequence::open(&prompted).unwrap();
+    let fusion = nemosplat_model::disentangler::FusionConfig::default();
+    let (base, sem) = seq.prompt_maps(0).unwrap().unwrap();
+    let want = nemosplat_model::disentangler::fuse_logits(&base, Some(&sem), &fusion);
+    let got = seq.dynamic_prob(0).unwrap().unwrap();
+    let (mut worst, mut n) = (0.0f32, 0);
+    for ((g, w), b) in got.iter().zip(&want).zip(&base) {
+        if (0.05..=0.95).contains(b) {
+            worst = worst.max((g - w).abs());
+            n += 1;
+        }
+    }
+    assert!(
+        n > 0 && worst <= 3.0 / 255.0,
+        "fusion off by {worst} on {n} pixels"
     );
 
     let orc = tmp.path().join("oracle");

@@ -56,19 +56,13 @@ impl MapsStore {
             .map(|&b| if b { 1.0 } else { 0.0 })
             .collect();
         let conf = maps.confidence.clone().unwrap_or_default();
-        let has = [if maps.confidence.is_some() {
-            1.0f32
-        } else {
-            0.0
-        }];
-        let has_prompt = [if maps.prompt_maps.is_some() {
-            1.0f32
-        } else {
-            0.0
-        }];
+        // Optional maps are stored as empty tensors beside a 0 / 1 flag.
+        let flag = |b: bool| [if b { 1.0f32 } else { 0.0 }];
+        let has = flag(maps.confidence.is_some());
+        let has_prompt = flag(maps.prompt_maps.is_some());
+        let has_restored = flag(maps.restored.is_some());
         let (base, sem) = maps.prompt_maps.clone().unwrap_or_default();
         let restored = maps.restored.clone().unwrap_or_default();
-        let has_restored = [if maps.restored.is_some() { 1.0f32 } else { 0.0 }];
         write_f32_safetensors(
             path,
             &[
