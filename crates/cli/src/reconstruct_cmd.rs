@@ -307,21 +307,8 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         mask_refine_eps: a.mask_refine_eps,
         ..NetworkConfig::default()
     };
-    if !(a.mask_refine_radius.is_finite()
-        && a.mask_refine_radius > 0.0
-        && a.mask_refine_radius <= 1.0)
-    {
-        bail!(
-            "--mask-refine-radius {} must be in (0, 1] (a fraction of the frame width)",
-            a.mask_refine_radius
-        );
-    }
-    if !(a.mask_refine_eps.is_finite() && a.mask_refine_eps > 0.0) {
-        bail!(
-            "--mask-refine-eps {} must be positive and finite",
-            a.mask_refine_eps
-        );
-    }
+    ncfg.check()
+        .context("--mask-refine-radius / --mask-refine-eps")?;
     nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
         Some(_) => "--tau".to_string(),
         None => format!(

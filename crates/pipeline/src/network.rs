@@ -72,6 +72,25 @@ pub enum Partition {
     AllStatic,
 }
 
+impl NetworkConfig {
+    /// Checks the constants a run cannot recover from once frames are flowing.
+    pub fn check(&self) -> Result<()> {
+        let r = self.mask_refine_radius;
+        if !(r.is_finite() && r > 0.0 && r <= 1.0) {
+            return Err(PipelineError::Invalid(format!(
+                "mask_refine_radius = {r} must be in (0, 1] (a fraction of the frame width)"
+            )));
+        }
+        let eps = self.mask_refine_eps;
+        if !(eps.is_finite() && eps > 0.0) {
+            return Err(PipelineError::Invalid(format!(
+                "mask_refine_eps = {eps} must be positive and finite"
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for NetworkConfig {
     fn default() -> Self {
         NetworkConfig {
@@ -140,6 +159,7 @@ pub fn reconstruct(
     cfg: &NetworkConfig,
     mut progress: impl FnMut(usize),
 ) -> Result<Reconstruction> {
+    cfg.check()?;
     let gcfg = &net.config.geometry;
     let sh = net.config.gaussian_head.sh_degree;
     let ch = net.config.gaussian_head.output_dim();

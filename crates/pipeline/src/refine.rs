@@ -9,7 +9,7 @@
 //! output keeps the probability's layout but follows the colour edges of the frame. It is not
 //! learned; its two constants were chosen on the validation sequences (`models/small/README.md`).
 //!
-//! [`guided_filter`] uses integral images (`O(1)` per pixel whatever `r`; about 80 bytes a pixel
+//! [`guided_filter`] uses integral images (`O(1)` per pixel whatever `r`; about 70 bytes a pixel
 //! at its peak); [`guided_filter_reference`]
 //! sums every window directly, for the tests. Windows are clipped at the border and normalised
 //! by the number of pixels inside, as in the paper's box filter.
