@@ -24,6 +24,11 @@ use nemosplat_data::io::write_atomic;
 use nemosplat_data::{Layer, MaskKind, Sequence};
 use nemosplat_eval::ate::{ate, Alignment};
 use nemosplat_eval::image::{psnr, ssim_3dgs};
+
+/// PSNR on the pixels of `mask` (all channels).
+fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+    nemosplat_eval::image::masked_psnr(a, b, Some(mask))
+}
 use nemosplat_eval::lpips::{default_weights_dir, Lpips, LpipsNet};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -107,24 +112,6 @@ fn absrel(pred: &[f32], gt: &[f32], valid: &[bool]) -> (f64, usize) {
         }
     }
     (sum, n)
-}
-
-/// PSNR on the pixels of `mask` (all channels).
-fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
-    let (mut se, mut n) = (0.0, 0usize);
-    for (p, &m) in mask.iter().enumerate() {
-        if m {
-            for c in 0..3 {
-                let d = a[3 * p + c] as f64 - b[3 * p + c] as f64;
-                se += d * d;
-                n += 1;
-            }
-        }
-    }
-    if n == 0 || se == 0.0 {
-        return f64::INFINITY;
-    }
-    -10.0 * (se / n as f64).log10()
 }
 
 fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Result<SequenceBench> {

@@ -41,7 +41,7 @@ enum Command {
     /// No-reference underwater image quality (UCIQE, UIQM) of one or more images.
     Quality(quality_cmd::QualityArgs),
     /// Reconstruct the 4D scene of a video or image folder (oracle mode: from ground truth).
-    Reconstruct(reconstruct_cmd::ReconstructArgs),
+    Reconstruct(Box<reconstruct_cmd::ReconstructArgs>),
     /// Convert a PyTorch checkpoint (StreamVGGT .pth) to safetensors, without Python.
     Convert(convert_cmd::ConvertArgs),
     /// Score predictions against ground truth (ATE, PSNR, SSIM, LPIPS; metrics.json, table.md).

@@ -13,3 +13,14 @@ pub fn bar(what: &str) -> ProgressBar {
     bar.set_prefix(what.to_string());
     bar
 }
+
+/// The refinement's bar: step, loss (the message) and time left.
+pub fn refine_bar(steps: usize) -> ProgressBar {
+    let bar = ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
+    if let Ok(style) = ProgressStyle::with_template(
+        "    refine [{bar:30}] step {pos}/{len} {msg} elapsed {elapsed} eta {eta}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
+}

@@ -7,6 +7,9 @@ use clap::Args;
 use nemosplat_data::{Overwrite, Sequence};
 use nemosplat_pipeline::oracle::{self, OracleConfig};
 use nemosplat_pipeline::outputs;
+use nemosplat_pipeline::refinement::{
+    self, CameraRefine, Holdout, MediumRefine, RefineConfig, SplitUpdate,
+};
 use std::path::PathBuf;
 
 /// Arguments of `nemosplat reconstruct`.
@@ -98,6 +101,34 @@ pub struct ReconstructArgs {
     /// The refinement's ridge (a colour variance; colours in [0, 1]).
     #[arg(long, default_value_t = nemosplat_pipeline::network::NetworkConfig::default().mask_refine_eps)]
     pub mask_refine_eps: f32,
+    /// Test-time refinement: optimise the scene, its medium and the cameras against the
+    /// recorded frames through the rasterizer and the formation model (network mode).
+    #[arg(long)]
+    pub refine: bool,
+    /// The refinement's settings as TOML (the fields of `RefineConfig`; missing ones keep
+    /// their defaults); the flags below override it.
+    #[arg(long)]
+    pub refine_config: Option<PathBuf>,
+    /// Refinement steps (one frame each) [default: 1500].
+    #[arg(long)]
+    pub refine_steps: Option<usize>,
+    /// Stop the refinement after this many seconds.
+    #[arg(long)]
+    pub refine_time: Option<f64>,
+    /// Seed of the refinement's frame order and densification.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ablations of the refinement: camera refinement, the medium, the split update.
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_camera: ToggleArg,
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_medium: ToggleArg,
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_split: ToggleArg,
+    /// Hold out frames i with i % K == K / 2 (K >= 2): never fitted, only their pose; rendered
+    /// and scored against their recording in `holdout/`.
+    #[arg(long)]
+    pub holdout_every: Option<usize>,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -305,10 +336,13 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         },
         mask_refine_radius: a.mask_refine_radius,
         mask_refine_eps: a.mask_refine_eps,
+        holdout_every: a.holdout_every,
         ..NetworkConfig::default()
     };
     ncfg.check()
-        .context("--mask-refine-radius / --mask-refine-eps")?;
+        .context("--mask-refine-radius / --mask-refine-eps / --holdout-every")?;
+    let rcfg = refine_config(a)?;
+    rcfg.check()?;
     nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
         Some(_) => "--tau".to_string(),
         None => format!(
@@ -325,10 +359,11 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     if let Some(p) = &a.prompt {
         rec.provenance["prompt_text"] = serde_json::json!(p);
     }
+    bar.finish_and_clear();
+    refine_and_hold_out(a, &input, &ncfg, &rcfg, &mut rec)?;
     if let Some(st) = &novel_stamps {
         rec.novel_views = outputs::novel_views_at(&rec, st);
     }
-    bar.finish_and_clear();
     rec.timings.insert(0, ("load model".into(), load_s));
     let n = rec.frames.len();
     let net_s = rec
@@ -348,6 +383,101 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         total / n.max(1) as f64,
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
+    Ok(())
+}
+
+/// An ablation switch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ToggleArg {
+    On,
+    Off,
+}
+
+/// The refinement's configuration: the TOML file if given, then the flags.
+fn refine_config(a: &ReconstructArgs) -> Result<RefineConfig> {
+    let mut c = match &a.refine_config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str::<RefineConfig>(&text)
+                .with_context(|| format!("{}: not a refinement configuration", p.display()))?
+        }
+        None => RefineConfig::default(),
+    };
+    if let Some(n) = a.refine_steps {
+        c.steps = n;
+    }
+    if a.refine_time.is_some() {
+        c.time_limit_s = a.refine_time;
+    }
+    c.seed = a.seed;
+    let off = |t: ToggleArg| t == ToggleArg::Off;
+    if off(a.refine_camera) {
+        c.camera = CameraRefine::Off;
+    }
+    if off(a.refine_medium) {
+        c.medium = MediumRefine::Off;
+    }
+    if off(a.refine_split) {
+        c.split = SplitUpdate::Off;
+    }
+    Ok(c)
+}
+
+/// The refinement and the held-out frames' poses and scores, on the recorded frames read again.
+fn refine_and_hold_out(
+    a: &ReconstructArgs,
+    input: &nemosplat_data::Input,
+    ncfg: &nemosplat_pipeline::network::NetworkConfig,
+    rcfg: &RefineConfig,
+    rec: &mut outputs::Reconstruction,
+) -> Result<()> {
+    let holdout = a.holdout_every.map(Holdout::new).transpose()?;
+    if !a.refine && holdout.is_none() {
+        return Ok(());
+    }
+    let mut recorded = Vec::new();
+    let select = nemosplat_data::FrameSelect {
+        stride: ncfg.stride,
+        max_frames: ncfg.max_frames,
+    };
+    input.for_each_frame(select, |f| -> nemosplat_data::Result<()> {
+        recorded.push(f.rgb.data);
+        Ok(())
+    })?;
+    if a.refine {
+        let bar = crate::progress::refine_bar(rcfg.steps);
+        let t0 = std::time::Instant::now();
+        let report = refinement::refine(rec, &recorded, holdout, rcfg, |s, _, loss| {
+            bar.set_position(s as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+        })?;
+        bar.finish_and_clear();
+        rec.timings
+            .push(("refinement".into(), t0.elapsed().as_secs_f64()));
+        rec.provenance["refinement"] = serde_json::to_value(rcfg)?;
+        rec.refinement = Some(report);
+    } else if let Some(h) = holdout {
+        let t0 = std::time::Instant::now();
+        refinement::fit_holdout_only(rec, &recorded, h, rcfg)?;
+        rec.timings
+            .push(("held-out poses".into(), t0.elapsed().as_secs_f64()));
+    }
+    if let Some(h) = holdout {
+        use nemosplat_eval::lpips::{default_weights_dir, Lpips, LpipsNet};
+        let lp = Lpips::load(LpipsNet::Alex, &default_weights_dir()).ok();
+        if lp.is_none() {
+            eprintln!(
+                "warning: no LPIPS weights (scripts/fetch_lpips.sh): held-out LPIPS not scored"
+            );
+        }
+        rec.holdout = Some(nemosplat_pipeline::holdout::score(
+            rec,
+            &recorded,
+            h,
+            lp.as_ref(),
+        )?);
+    }
     Ok(())
 }
 

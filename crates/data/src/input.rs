@@ -117,12 +117,13 @@ impl Input {
     }
 
     /// Reads the selected frames, in order, calling `each` for every one (video frames are
-    /// streamed: memory stays at one frame).
-    pub fn for_each_frame(
+    /// streamed: memory stays at one frame). The first error, the input's or `each`'s, stops the
+    /// reading and is returned as it is (`E`: the caller's error type).
+    pub fn for_each_frame<E: From<DataError>>(
         &self,
         select: FrameSelect,
-        mut each: impl FnMut(Frame) -> Result<()>,
-    ) -> Result<usize> {
+        mut each: impl FnMut(Frame) -> std::result::Result<(), E>,
+    ) -> std::result::Result<usize, E> {
         let mut kept = 0;
         match self {
             Input::Sequence(seq) => {
@@ -165,7 +166,8 @@ impl Input {
                                     rgb.height,
                                     first.display()
                                 ),
-                            ))
+                            )
+                            .into())
                         }
                         _ => {}
                     }
@@ -186,7 +188,8 @@ impl Input {
             return Err(DataError::Invalid(format!(
                 "{}: no frames selected",
                 self.path().display()
-            )));
+            ))
+            .into());
         }
         Ok(kept)
     }
@@ -315,11 +318,11 @@ pub fn probe_video(path: &Path) -> Result<VideoInfo> {
     })
 }
 
-fn decode_video(
+fn decode_video<E: From<DataError>>(
     info: &VideoInfo,
     select: FrameSelect,
-    each: &mut dyn FnMut(Frame) -> Result<()>,
-) -> Result<usize> {
+    each: &mut dyn FnMut(Frame) -> std::result::Result<(), E>,
+) -> std::result::Result<usize, E> {
     let path = &info.path;
     // -noautorotate: frames come out in the stored size, the one ffprobe reported.
     let mut child = Command::new("ffmpeg")
@@ -352,12 +355,13 @@ fn decode_video(
                 result = Err(DataError::format(
                     path,
                     format!("frame {i} truncated ({n} of {frame_bytes} bytes)"),
-                ));
+                )
+                .into());
                 break;
             }
             Ok(_) => {}
             Err(e) => {
-                result = Err(DataError::io(path, e));
+                result = Err(DataError::io(path, e).into());
                 break;
             }
         }
@@ -383,11 +387,21 @@ fn decode_video(
     }
     let status = child.wait().map_err(|e| DataError::io(path, e))?;
     result?;
-    // Stopping early closes the pipe, which ffmpeg reports as a failure: only a full read counts.
+    finish_decode(path, &status, &err, select, kept).map_err(E::from)
+}
+
+/// The decoder's exit judged: stopping early closes the pipe, which ffmpeg reports as a failure.
+fn finish_decode(
+    path: &Path,
+    status: &std::process::ExitStatus,
+    err: &str,
+    select: FrameSelect,
+    kept: usize,
+) -> Result<usize> {
     let stopped_early = select.max_frames.is_some_and(|m| kept >= m);
     if !status.success() && !stopped_early {
         return Err(DataError::Ffmpeg {
-            path: path.clone(),
+            path: path.to_path_buf(),
             msg: format!("decoding failed: {}", err.trim()),
         });
     }

@@ -50,7 +50,7 @@ fn collect(input: &Input, select: FrameSelect) -> Vec<Frame> {
     input
         .for_each_frame(select, |f| {
             out.push(f);
-            Ok(())
+            Ok::<(), nemosplat_data::DataError>(())
         })
         .unwrap();
     out
@@ -109,7 +109,9 @@ fn image_folder_in_natural_order_with_stride_and_limit() {
     write_rgb_png(&d.join("f11.png"), &vec![0.0; 3 * 8 * 8], 8, 8).unwrap();
     let input = Input::open(d).unwrap();
     let e = input
-        .for_each_frame(FrameSelect::default(), |_| Ok(()))
+        .for_each_frame(FrameSelect::default(), |_| {
+            Ok::<(), nemosplat_data::DataError>(())
+        })
         .unwrap_err()
         .to_string();
     assert!(e.contains("f11.png") && e.contains("one size"), "{e}");

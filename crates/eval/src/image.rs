@@ -29,12 +29,48 @@ pub fn psnr(a: &[f64], b: &[f64]) -> Result<f64> {
             b.len()
         )));
     }
-    let m = mse(a, b);
-    Ok(if m == 0.0 {
+    Ok(psnr_from_mse(mse(a, b)))
+}
+
+/// PSNR with data range 1 of a mean squared error: `10 log10(1 / mse)`, infinite for 0, NaN
+/// for NaN (nothing scored). The one PSNR of the workspace: every other is built on it.
+pub fn psnr_from_mse(mse: f64) -> f64 {
+    if mse == 0.0 {
         f64::INFINITY
     } else {
-        10.0 * (1.0 / m).log10()
-    })
+        10.0 * (1.0 / mse).log10()
+    }
+}
+
+/// Squared error and entry count of two `[N, 3]` f32 images over the pixels where `mask: [N]`
+/// holds (all pixels without a mask), accumulated into `(se, n)` so that several frames pool.
+pub fn accumulate_se(a: &[f32], b: &[f32], mask: Option<&[bool]>, acc: &mut (f64, usize)) {
+    for (p, (x, y)) in a.chunks_exact(3).zip(b.chunks_exact(3)).enumerate() {
+        if mask.is_some_and(|m| !m[p]) {
+            continue;
+        }
+        for c in 0..3 {
+            let d = f64::from(x[c]) - f64::from(y[c]);
+            acc.0 += d * d;
+        }
+        acc.1 += 3;
+    }
+}
+
+/// PSNR of pooled squared errors `(se, n)`; NaN when nothing was scored.
+pub fn psnr_of_se((se, n): (f64, usize)) -> f64 {
+    if n == 0 {
+        f64::NAN
+    } else {
+        psnr_from_mse(se / n as f64)
+    }
+}
+
+/// PSNR of two `[N, 3]` f32 images on the pixels of `mask` (NaN when it is empty).
+pub fn masked_psnr(a: &[f32], b: &[f32], mask: Option<&[bool]>) -> f64 {
+    let mut acc = (0.0, 0);
+    accumulate_se(a, b, mask, &mut acc);
+    psnr_of_se(acc)
 }
 
 /// The 11-tap Gaussian window (sigma 1.5) normalised to sum 1.

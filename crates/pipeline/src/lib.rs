@@ -6,10 +6,13 @@
 //!
 //! What it does not do: run the network itself (`nemosplat-model`) or train.
 
+pub mod assemble;
+pub mod holdout;
 pub mod network;
 pub mod oracle;
 pub mod outputs;
 pub mod refine;
+pub mod refinement;
 
 /// Errors of the pipeline.
 #[derive(Debug, thiserror::Error)]
@@ -18,6 +21,8 @@ pub enum PipelineError {
     Data(#[from] nemosplat_data::DataError),
     #[error(transparent)]
     Scene(#[from] nemosplat_scene::SceneError),
+    #[error(transparent)]
+    Splat(#[from] nemosplat_splat::SplatError),
     #[error("medium: {0}")]
     Medium(#[from] nemosplat_medium::MediumError),
     #[error("{0}")]

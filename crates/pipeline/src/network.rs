@@ -5,23 +5,27 @@
 //! (log-sum-exp confidences carry over, so memory follows the scene, not the video length).
 //! Outputs are resampled to the original frame size.
 
+use crate::assemble::{FusePolicy, SceneAssembler};
 use crate::outputs::{FrameMaps, FramePrediction, MapsStore, Reconstruction, SpillDir};
 use crate::refine::{guided_filter, MaskRefine};
 use crate::{PipelineError, Result};
 use candle_core::{Device, Tensor};
 use nemosplat_data::format::Intrinsics;
+use nemosplat_data::input::Frame;
+use nemosplat_data::poses::Mat4;
 use nemosplat_data::{FrameSelect, Input};
 use nemosplat_medium::Medium;
 use nemosplat_model::aggregator::CachePolicy;
+use nemosplat_model::geometry::GeometryStream;
 use nemosplat_model::interp::bilinear_resize;
-use nemosplat_model::nemosplat::{NemoSplatNet, WaterModel};
+use nemosplat_model::nemosplat::{FrameOutput, NemoSplatNet, WaterModel};
 use nemosplat_model::pose::decode;
-use nemosplat_model::preprocess::preprocess;
+use nemosplat_model::preprocess::{preprocess, Preprocessed};
 use nemosplat_scene::gaussian::GaussianSet;
 use nemosplat_scene::partition::{roles, select, PixelRole};
-use nemosplat_scene::scene4d::{Scene4D, SceneFrame};
+use nemosplat_scene::scene4d::SceneFrame;
 use nemosplat_scene::unproject::{unproject, PixelCentre};
-use nemosplat_scene::voxel::voxelize;
+use nemosplat_splat::Camera;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -51,6 +55,10 @@ pub struct NetworkConfig {
     /// The refinement's ridge `eps` (colour variance, colours in [0, 1]).
     #[serde(default = "default_refine_eps")]
     pub mask_refine_eps: f32,
+    /// Frames `i % K == K / 2` are held out: they add no Gaussians to the scene (their pose
+    /// and maps are still predicted), so that they can score novel views of real video.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub holdout_every: Option<usize>,
 }
 
 fn default_refine_radius() -> f32 {
@@ -81,6 +89,9 @@ impl NetworkConfig {
                 "mask_refine_radius = {r} must be in (0, 1] (a fraction of the frame width)"
             )));
         }
+        if let Some(k) = self.holdout_every {
+            crate::refinement::Holdout::new(k)?;
+        }
         let eps = self.mask_refine_eps;
         if !(eps.is_finite() && eps > 0.0) {
             return Err(PipelineError::Invalid(format!(
@@ -105,6 +116,7 @@ impl Default for NetworkConfig {
             mask_refine: MaskRefine::Guided,
             mask_refine_radius: default_refine_radius(),
             mask_refine_eps: default_refine_eps(),
+            holdout_every: None,
         }
     }
 }
@@ -131,21 +143,299 @@ fn resample(v: &[f32], h: usize, w: usize, c: usize, oh: usize, ow: usize) -> Re
         .map_err(|e| PipelineError::Invalid(e.to_string()))
 }
 
-struct StaticPool {
-    pts: Vec<f32>,
-    feats: Vec<f32>,
-    conf: Vec<f32>,
+/// A fresh folder in the temp dir for the frames' maps (removed with the reconstruction).
+fn spill_dir() -> Result<std::sync::Arc<SpillDir>> {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let d = std::env::temp_dir().join(format!("nemosplat-spill-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&d)
+        .map_err(|e| PipelineError::Invalid(format!("{}: {e}", d.display())))?;
+    Ok(std::sync::Arc::new(SpillDir(d)))
 }
 
-impl StaticPool {
-    fn fuse(&mut self, voxel: f32) -> Result<()> {
-        if self.conf.is_empty() {
-            return Ok(());
+/// The camera the network predicted for a frame, at the network's and at the frame's size.
+struct FrameCamera {
+    /// `cam_from_world` (rigid, last row 0 0 0 1).
+    cam_from_world: Mat4,
+    /// Intrinsics at the network's size.
+    k_net: [f32; 4],
+    /// Intrinsics at the original frame size.
+    k_frame: Intrinsics,
+}
+
+impl FrameCamera {
+    /// Decodes the pose encoding `[9]` of a `w x h` prediction; `info` maps to the frame's size.
+    fn decode(pose_enc: &[f32; 9], w: usize, h: usize, info: &Preprocessed, name: &str) -> Self {
+        // A field of view the ReLU clipped to 0 (or beyond pi) has no pinhole camera; keep
+        // it in a usable range (the reference would divide by zero).
+        let mut enc = *pose_enc;
+        for v in &mut enc[7..9] {
+            if !(v.is_finite() && *v >= 0.05 && *v <= 3.0) {
+                tracing::warn!(fov = *v, frame = %name, "field of view clamped to [0.05, 3.0] rad");
+                *v = if v.is_finite() {
+                    v.clamp(0.05, 3.0)
+                } else {
+                    1.0
+                };
+            }
         }
-        let v = voxelize(&self.pts, &self.feats, &self.conf, voxel)?;
-        self.pts = v.means;
-        self.feats = v.feats;
-        self.conf = v.conf_lse;
+        let cam = decode(&enc, h, w);
+        let k0 = info.intrinsics_in_original(cam.intrinsics);
+        let mut m4 = [[0.0f64; 4]; 4];
+        m4[..3].copy_from_slice(&cam.cam_from_world);
+        m4[3][3] = 1.0;
+        FrameCamera {
+            cam_from_world: m4,
+            k_net: cam.intrinsics.map(|v| v as f32),
+            k_frame: Intrinsics {
+                fx: k0[0],
+                fy: k0[1],
+                cx: k0[2],
+                cy: k0[3],
+            },
+        }
+    }
+
+    /// `cam_from_world` as the `[3, 4]` f32 rows unprojection takes.
+    fn pose3(&self) -> [[f32; 4]; 3] {
+        [0, 1, 2].map(|r| self.cam_from_world[r].map(|v| v as f32))
+    }
+
+    /// The rasterizer's camera at the frame's size (gsplat's near and far).
+    fn camera(&self, width: usize, height: usize) -> Camera<f32> {
+        let k = &self.k_frame;
+        Camera::from_parts(width, height, [k.fx, k.fy, k.cx, k.cy], self.cam_from_world)
+    }
+}
+
+/// `P_final` at the frame's size, refined on the frame's edges, and the probability the
+/// partition uses at the network's size.
+fn dynamic_probability(
+    out: &FrameOutput,
+    frame: &[f32],
+    (hh, ww): (usize, usize),
+    cfg: &NetworkConfig,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (h, w) = (out.height, out.width);
+    let up = resample(&out.dynamic_prob, h, w, 1, hh, ww)?;
+    match cfg.mask_refine {
+        MaskRefine::Off => Ok((up, out.dynamic_prob.clone())),
+        MaskRefine::Guided => {
+            let r = ((cfg.mask_refine_radius * ww as f32).round() as usize).max(1);
+            let refined = guided_filter(frame, &up, ww, hh, r, cfg.mask_refine_eps)?;
+            let at_net = resample(&refined, hh, ww, 1, h, w)?;
+            Ok((refined, at_net))
+        }
+    }
+}
+
+/// Median depth of the pixels that are not open water (1 when there are none).
+fn median_surface_depth(depth: &[f32], water: &[bool]) -> f32 {
+    let mut d: Vec<f32> = depth
+        .iter()
+        .zip(water)
+        .filter(|(_, &wt)| !wt)
+        .map(|(&d, _)| d)
+        .collect();
+    d.sort_by(|a, b| a.total_cmp(b));
+    d.get(d.len() / 2).copied().unwrap_or(1.0).max(1e-6)
+}
+
+/// Splits a frame's per-pixel Gaussians: static ones into the assembler's pool, dynamic ones
+/// into the frame's set (activated). `roles`: per pixel at the network's size.
+fn split_gaussians(
+    out: &FrameOutput,
+    means: &[f32],
+    r: &[PixelRole],
+    sh: usize,
+    ch: usize,
+    asm: &mut SceneAssembler,
+) -> Result<GaussianSet> {
+    let np = out.height * out.width;
+    let pixel = |p: usize| (0..ch - 1).map(move |c| out.raw_gaussians[c * np + p]);
+    for p in select(r, PixelRole::Static) {
+        asm.push_static(
+            &means[3 * p..3 * p + 3],
+            pixel(p),
+            out.raw_gaussians[(ch - 1) * np + p],
+        );
+    }
+    let dp = select(r, PixelRole::Dynamic);
+    let (mut dm, mut draw) = (Vec::new(), Vec::new());
+    for &p in &dp {
+        dm.extend_from_slice(&means[3 * p..3 * p + 3]);
+        draw.extend(pixel(p));
+    }
+    Ok(GaussianSet::activate(&dm, &draw, sh, 0.0)?)
+}
+
+/// The frame's maps at its original size: depth, confidence, the prompt maps, the water mask,
+/// the medium and the recorded frame restored pixel by pixel.
+fn frame_maps(
+    out: &FrameOutput,
+    frame: &[f32],
+    (hh, ww): (usize, usize),
+    dyn_prob: Vec<f32>,
+) -> Result<FrameMaps> {
+    let (h, w) = (out.height, out.width);
+    let depth = resample(&out.depth, h, w, 1, hh, ww)?;
+    let conf = resample(&out.depth_conf, h, w, 1, hh, ww)?;
+    let prompt_maps = match &out.prompt_maps {
+        Some((b, s)) => Some((resample(b, h, w, 1, hh, ww)?, resample(s, h, w, 1, hh, ww)?)),
+        None => None,
+    };
+    let water: Vec<bool> = resample(&out.water_prob, h, w, 1, hh, ww)?
+        .iter()
+        .map(|&p| p >= 0.5)
+        .collect();
+    let medium = Medium {
+        width: ww,
+        height: hh,
+        beta_d: resample(&out.beta_d, h, w, 3, hh, ww)?,
+        beta_b: resample(&out.beta_b, h, w, 3, hh, ww)?,
+        b_inf: out.b_inf,
+    };
+    let restored = restored_frame(frame, &depth, &medium, &water)?;
+    Ok(FrameMaps {
+        depth,
+        confidence: Some(conf),
+        dynamic_prob: dyn_prob,
+        prompt_maps,
+        water,
+        medium,
+        restored: Some(restored),
+    })
+}
+
+/// The recorded frame restored pixel by pixel (paper, Eq. underwater_formation inverted): sharp
+/// where `clean/`, rendered from per-pixel Gaussians, is as blurred as they are. Black on open
+/// water, clamped to [0, 1] elsewhere.
+pub(crate) fn restored_frame(
+    frame: &[f32],
+    depth: &[f32],
+    medium: &Medium,
+    water: &[bool],
+) -> Result<Vec<f32>> {
+    let mut restored =
+        nemosplat_medium::restore(frame, depth, medium, nemosplat_medium::DEFAULT_T_MIN)?;
+    for (p, &wt) in water.iter().enumerate() {
+        let px = &mut restored[3 * p..3 * p + 3];
+        if wt {
+            px.fill(0.0);
+        } else {
+            px.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+        }
+    }
+    Ok(restored)
+}
+
+/// The state of a streaming reconstruction between frames.
+struct Streaming<'a> {
+    net: &'a NemoSplatNet,
+    text: Option<&'a Tensor>,
+    cfg: &'a NetworkConfig,
+    st: GeometryStream,
+    spill: std::sync::Arc<SpillDir>,
+    asm: SceneAssembler,
+    frames: Vec<FramePrediction>,
+    size: (usize, usize),
+    median_depth: f32,
+    t_net: f64,
+    t_scene: f64,
+}
+
+impl Streaming<'_> {
+    /// One frame through the network and into the scene.
+    fn push(&mut self, f: &Frame) -> Result<()> {
+        let gcfg = &self.net.config.geometry;
+        let sh = self.net.config.gaussian_head.sh_degree;
+        let ch = self.net.config.gaussian_head.output_dim();
+        let (hh, ww) = (f.rgb.height, f.rgb.width);
+        self.size = (hh, ww);
+        let t0 = Instant::now();
+        let (x, info) = preprocess(
+            &[&f.rgb.data],
+            hh,
+            ww,
+            gcfg.input_width,
+            gcfg.patch_size,
+            &Device::Cpu,
+        )
+        .map_err(model_err)?;
+        let out = self
+            .net
+            .step(&x, &mut self.st, self.text)
+            .map_err(model_err)?;
+        self.t_net += t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (h, w) = (out.height, out.width);
+        let cam = FrameCamera::decode(&out.pose_enc, w, h, &info, &f.name);
+        let means = unproject(
+            &out.depth,
+            w,
+            h,
+            cam.k_net,
+            &cam.pose3(),
+            PixelCentre::Integer,
+        )?;
+        let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
+        // Baked water (the "w/o media head" ablation): open water is Gaussians too, since
+        // no formation model paints it.
+        let carries = match self.net.config.water {
+            WaterModel::Physical => water.clone(),
+            WaterModel::Baked => vec![false; water.len()],
+        };
+        let (dyn_prob, p_partition) = dynamic_probability(&out, &f.rgb.data, (hh, ww), self.cfg)?;
+        let r = match self.cfg.partition {
+            Partition::Disentangler => roles(&p_partition, &carries, self.cfg.tau)?,
+            Partition::AllStatic => {
+                roles(&vec![0.0; out.dynamic_prob.len()], &carries, self.cfg.tau)?
+            }
+        };
+        if self.asm.voxel().is_none() {
+            self.median_depth = median_surface_depth(&out.depth, &water);
+            self.asm.set_voxel(self.cfg.voxel_rel * self.median_depth);
+        }
+        let held_out = self
+            .cfg
+            .holdout_every
+            .is_some_and(|k| self.frames.len() % k == k / 2);
+        let dynamic = if held_out {
+            GaussianSet {
+                sh_degree: sh,
+                ..GaussianSet::default()
+            }
+        } else {
+            split_gaussians(&out, &means, &r, sh, ch, &mut self.asm)?
+        };
+        let camera = cam.camera(ww, hh);
+        self.asm.push_frame(
+            SceneFrame {
+                camera,
+                stamp: f.stamp,
+                medium: None,
+            },
+            dynamic,
+        )?;
+        let maps = frame_maps(&out, &f.rgb.data, (hh, ww), dyn_prob)?;
+        // The maps wait on disk for the rendering at the end: memory does not grow with
+        // the video.
+        let b_inf = maps.medium.b_inf;
+        let path = self
+            .spill
+            .0
+            .join(format!("{:06}.safetensors", self.frames.len()));
+        let store = MapsStore::spill(&maps, &path)?;
+        self.frames.push(FramePrediction {
+            name: f.name.clone(),
+            stamp: f.stamp,
+            cam_from_world: cam.cam_from_world,
+            intrinsics: cam.k_frame,
+            b_inf,
+            maps: store,
+        });
+        self.t_scene += t1.elapsed().as_secs_f64();
         Ok(())
     }
 }
@@ -160,196 +450,41 @@ pub fn reconstruct(
     mut progress: impl FnMut(usize),
 ) -> Result<Reconstruction> {
     cfg.check()?;
-    let gcfg = &net.config.geometry;
     let sh = net.config.gaussian_head.sh_degree;
-    let ch = net.config.gaussian_head.output_dim();
-    let mut st = net.stream(cfg.cache);
-    let spill = {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        let d =
-            std::env::temp_dir().join(format!("nemosplat-spill-{}-{nanos}", std::process::id()));
-        std::fs::create_dir_all(&d)
-            .map_err(|e| PipelineError::Invalid(format!("{}: {e}", d.display())))?;
-        std::sync::Arc::new(SpillDir(d))
+    let mut s = Streaming {
+        net,
+        text,
+        cfg,
+        st: net.stream(cfg.cache),
+        spill: spill_dir()?,
+        asm: SceneAssembler::new(sh, FusePolicy::Every(cfg.fuse_every.max(1)), None),
+        frames: Vec::new(),
+        size: (0, 0),
+        median_depth: 1.0,
+        t_net: 0.0,
+        t_scene: 0.0,
     };
-    let mut pool = StaticPool {
-        pts: Vec::new(),
-        feats: Vec::new(),
-        conf: Vec::new(),
-    };
-    let (mut frames, mut dynamic, mut scene_frames) = (Vec::new(), Vec::new(), Vec::new());
-    let mut voxel = None;
-    let mut size = (0usize, 0usize);
-    let mut failure: Option<PipelineError> = None;
-    let (mut t_net, mut t_scene) = (0.0f64, 0.0f64);
     let select_frames = FrameSelect {
         stride: cfg.stride,
         max_frames: cfg.max_frames,
     };
-    let mut median_depth = 1.0f32;
-    let n = input.for_each_frame(select_frames, |f| {
-        let mut run = || -> Result<()> {
-            let (hh, ww) = (f.rgb.height, f.rgb.width);
-            size = (hh, ww);
-            let t0 = Instant::now();
-            let (x, info) = preprocess(&[&f.rgb.data], hh, ww, gcfg.input_width, gcfg.patch_size, &Device::Cpu).map_err(model_err)?;
-            let out = net.step(&x, &mut st, text).map_err(model_err)?;
-            t_net += t0.elapsed().as_secs_f64();
-            let t1 = Instant::now();
-            let (h, w) = (out.height, out.width);
-            // A field of view the ReLU clipped to 0 (or beyond pi) has no pinhole camera; keep
-            // it in a usable range (the reference would divide by zero).
-            let mut enc = out.pose_enc;
-            for v in &mut enc[7..9] {
-                if !(v.is_finite() && *v >= 0.05 && *v <= 3.0) {
-                    tracing::warn!(fov = *v, frame = %f.name, "field of view clamped to [0.05, 3.0] rad");
-                    *v = if v.is_finite() { v.clamp(0.05, 3.0) } else { 1.0 };
-                }
-            }
-            let cam = decode(&enc, h, w);
-            let k_in = cam.intrinsics;
-            let k0 = info.intrinsics_in_original(k_in);
-            let pose3 = cam.cam_from_world.map(|r| r.map(|v| v as f32));
-            let kf = k_in.map(|v| v as f32);
-            let means = unproject(&out.depth, w, h, kf, &pose3, PixelCentre::Integer)?;
-            let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
-            // Baked water (the "w/o media head" ablation): open water is Gaussians too, since
-            // no formation model paints it.
-            let carries = match net.config.water {
-                WaterModel::Physical => water.clone(),
-                WaterModel::Baked => vec![false; water.len()],
-            };
-            // P_final at the frame's size, refined on the frame's edges; the partition uses the
-            // same probability at the network's size.
-            let dyn_prob = {
-                let up = resample(&out.dynamic_prob, h, w, 1, hh, ww)?;
-                match cfg.mask_refine {
-                    MaskRefine::Off => up,
-                    MaskRefine::Guided => {
-                        let r = ((cfg.mask_refine_radius * ww as f32).round() as usize).max(1);
-                        guided_filter(&f.rgb.data, &up, ww, hh, r, cfg.mask_refine_eps)?
-                    }
-                }
-            };
-            let p_partition = match cfg.mask_refine {
-                MaskRefine::Off => out.dynamic_prob.clone(),
-                MaskRefine::Guided => resample(&dyn_prob, hh, ww, 1, h, w)?,
-            };
-            let r = match cfg.partition {
-                Partition::Disentangler => roles(&p_partition, &carries, cfg.tau)?,
-                Partition::AllStatic => roles(&vec![0.0; out.dynamic_prob.len()], &carries, cfg.tau)?,
-            };
-            if voxel.is_none() {
-                let mut d: Vec<f32> = out.depth.iter().zip(&water).filter(|(_, &wt)| !wt).map(|(&d, _)| d).collect();
-                d.sort_by(|a, b| a.total_cmp(b));
-                median_depth = d.get(d.len() / 2).copied().unwrap_or(1.0).max(1e-6);
-                voxel = Some(cfg.voxel_rel * median_depth);
-            }
-            let np = h * w;
-            let pixel = |p: usize| -> Vec<f32> { (0..ch - 1).map(|c| out.raw_gaussians[c * np + p]).collect() };
-            for p in select(&r, PixelRole::Static) {
-                pool.pts.extend_from_slice(&means[3 * p..3 * p + 3]);
-                pool.feats.extend(pixel(p));
-                pool.conf.push(out.raw_gaussians[(ch - 1) * np + p]);
-            }
-            let dp = select(&r, PixelRole::Dynamic);
-            let (mut dm, mut draw) = (Vec::new(), Vec::new());
-            for &p in &dp {
-                dm.extend_from_slice(&means[3 * p..3 * p + 3]);
-                draw.extend(pixel(p));
-            }
-            dynamic.push(GaussianSet::activate(&dm, &draw, sh, 0.0)?);
-            if frames.len() % cfg.fuse_every.max(1) == cfg.fuse_every.max(1) - 1 {
-                pool.fuse(voxel.unwrap_or(0.01))?;
-            }
-            // Per-frame maps at the original size.
-            let depth = resample(&out.depth, h, w, 1, hh, ww)?;
-            let conf = resample(&out.depth_conf, h, w, 1, hh, ww)?;
-            let prompt_maps = match &out.prompt_maps {
-                Some((b, s)) => Some((resample(b, h, w, 1, hh, ww)?, resample(s, h, w, 1, hh, ww)?)),
-                None => None,
-            };
-            let water_o: Vec<bool> = resample(&out.water_prob, h, w, 1, hh, ww)?.iter().map(|&p| p >= 0.5).collect();
-            let medium = Medium {
-                width: ww,
-                height: hh,
-                beta_d: resample(&out.beta_d, h, w, 3, hh, ww)?,
-                beta_b: resample(&out.beta_b, h, w, 3, hh, ww)?,
-                b_inf: out.b_inf,
-            };
-            let mut m4 = [[0.0f64; 4]; 4];
-            m4[..3].copy_from_slice(&cam.cam_from_world);
-            m4[3][3] = 1.0;
-            let intr = Intrinsics { fx: k0[0], fy: k0[1], cx: k0[2], cy: k0[3] };
-            let camera = nemosplat_splat::CameraFile {
-                width: ww,
-                height: hh,
-                fx: k0[0],
-                fy: k0[1],
-                cx: k0[2],
-                cy: k0[3],
-                cam_from_world: m4,
-                near: 0.01,
-                far: 1e10,
-            }
-            .to_camera();
-            // The recorded frame restored pixel by pixel (paper, Eq. underwater_formation inverted):
-            // sharp where `clean/`, rendered from per-pixel Gaussians, is as blurred as they are.
-            let mut restored = nemosplat_medium::restore(&f.rgb.data, &depth, &medium, nemosplat_medium::DEFAULT_T_MIN)?;
-            for (p, &wt) in water_o.iter().enumerate() {
-                let px = &mut restored[3 * p..3 * p + 3];
-                if wt {
-                    px.fill(0.0);
-                } else {
-                    px.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
-                }
-            }
-            // The maps wait on disk for the rendering at the end: memory does not grow with
-            // the video.
-            let b_inf = medium.b_inf;
-            let maps = FrameMaps {
-                depth,
-                confidence: Some(conf),
-                dynamic_prob: dyn_prob,
-                prompt_maps,
-                water: water_o,
-                medium,
-                restored: Some(restored),
-            };
-            let store = MapsStore::spill(&maps, &spill.0.join(format!("{:06}.safetensors", frames.len())))?;
-            scene_frames.push(SceneFrame { camera, stamp: f.stamp, medium: None });
-            frames.push(FramePrediction {
-                name: f.name.clone(),
-                stamp: f.stamp,
-                cam_from_world: m4,
-                intrinsics: intr,
-                b_inf,
-                maps: store,
-            });
-            t_scene += t1.elapsed().as_secs_f64();
-            progress(frames.len());
-            Ok(())
-        };
-        run().map_err(|e| {
-            let msg = e.to_string();
-            failure = Some(e);
-            nemosplat_data::DataError::Invalid(msg)
-        })
-    });
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    n?;
+    input.for_each_frame(select_frames, |f| -> Result<()> {
+        s.push(&f)?;
+        progress(s.frames.len());
+        Ok(())
+    })?;
     let t2 = Instant::now();
-    pool.fuse(voxel.unwrap_or(0.01))?;
-    let static_set = if pool.conf.is_empty() {
-        GaussianSet::default()
-    } else {
-        // Fused raw channels activate as in AnySplat.
-        GaussianSet::activate(&pool.pts, &pool.feats, sh, 0.0)?
-    };
+    let Streaming {
+        asm,
+        frames,
+        size,
+        median_depth,
+        spill,
+        t_net,
+        mut t_scene,
+        ..
+    } = s;
+    let scene = asm.finish(cfg.water_depth_rel * median_depth)?;
     t_scene += t2.elapsed().as_secs_f64();
     let name = input
         .path()
@@ -369,12 +504,7 @@ pub fn reconstruct(
         depth_units: "relative".into(),
         tau: cfg.tau,
         frames,
-        scene: Scene4D {
-            static_set,
-            dynamic,
-            frames: scene_frames,
-            water_depth: cfg.water_depth_rel * median_depth,
-        },
+        scene,
         novel_views: Vec::new(),
         provenance: serde_json::json!({
             "mode": "network",
@@ -390,5 +520,7 @@ pub fn reconstruct(
             ("scene (unproject, partition, fusion)".into(), t_scene),
         ],
         spill: Some(spill),
+        refinement: None,
+        holdout: None,
     })
 }

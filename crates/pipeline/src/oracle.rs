@@ -10,6 +10,7 @@
 //! also fitted alone against each frame's static pixels, so that it stands on its own in
 //! novel views (`FitOrder::Combined`).
 
+use crate::assemble::{FusePolicy, SceneAssembler};
 use crate::{PipelineError, Result};
 use nemosplat_data::{Layer, MaskKind, Sequence};
 use nemosplat_medium::{restore, DEFAULT_T_MIN};
@@ -18,7 +19,6 @@ use nemosplat_scene::gaussian::{raw_channels, GaussianSet};
 use nemosplat_scene::partition::{roles, select, PixelRole, DEFAULT_TAU};
 use nemosplat_scene::scene4d::{Scene4D, SceneFrame};
 use nemosplat_scene::unproject::{unproject, PixelCentre};
-use nemosplat_scene::voxel::voxelize;
 use nemosplat_splat::sh::SH_C0;
 use serde::{Deserialize, Serialize};
 
@@ -371,9 +371,7 @@ pub fn build(
         .and_then(|d| d.water_depth)
         .unwrap_or(100.0) as f32;
     let c = raw_channels(0);
-    let (mut pts, mut feats, mut conf) = (Vec::new(), Vec::new(), Vec::new());
-    let mut dynamic = Vec::with_capacity(gt.len());
-    let mut frames = Vec::with_capacity(gt.len());
+    let mut asm = SceneAssembler::new(0, FusePolicy::AtEnd, Some(cfg.voxel_size));
     let mut truth = Vec::with_capacity(gt.len());
     let mut observed = Vec::with_capacity(gt.len());
     // Per frame, the pixels no moving object touches (guard ring included): what the static
@@ -442,10 +440,8 @@ pub fn build(
             raw_degree0(cfg.opacity, sigma, rgb)
         };
         for p in select(&r, PixelRole::Static) {
-            pts.extend_from_slice(&means[3 * p..3 * p + 3]);
-            feats.extend_from_slice(&raw_of(p));
             // Closer observations are sharper: they dominate a voxel's average.
-            conf.push(-depth[p]);
+            asm.push_static(&means[3 * p..3 * p + 3], raw_of(p), -depth[p]);
         }
         // Pure silhouette pixels also join the static scene (else no view ever fills the rim a
         // silhouette leaves), at a low confidence so that clean observations win a voxel.
@@ -458,9 +454,11 @@ pub fn build(
                 )
         };
         for p in (0..w * h).filter(|&p| pure_ok(p)) {
-            pts.extend_from_slice(&means_true[3 * p..3 * p + 3]);
-            feats.extend_from_slice(&raw_of(p));
-            conf.push(-depth_true[p] - cfg.edge_conf_penalty);
+            asm.push_static(
+                &means_true[3 * p..3 * p + 3],
+                raw_of(p),
+                -depth_true[p] - cfg.edge_conf_penalty,
+            );
         }
         let dp = select(&r, PixelRole::Dynamic);
         // The frame's own Gaussians move along their rays towards the camera by a fraction of
@@ -475,12 +473,14 @@ pub fn build(
             dm.extend_from_slice(&means[3 * p..3 * p + 3]);
             draw.extend_from_slice(&raw_of(p));
         }
-        dynamic.push(GaussianSet::activate(&dm, &draw, 0, 0.0)?);
-        frames.push(SceneFrame {
-            camera,
-            stamp: gt.meta.frames[i].stamp,
-            medium: Some(medium.clone()),
-        });
+        asm.push_frame(
+            SceneFrame {
+                camera,
+                stamp: gt.meta.frames[i].stamp,
+                medium: Some(medium.clone()),
+            },
+            GaussianSet::activate(&dm, &draw, 0, 0.0)?,
+        )?;
         truth.push(crate::outputs::FrameMaps {
             depth: depth_true,
             confidence: None,
@@ -494,19 +494,7 @@ pub fn build(
             restored: None,
         });
     }
-    let static_set = if conf.is_empty() {
-        GaussianSet::default()
-    } else {
-        let vx = voxelize(&pts, &feats, &conf, cfg.voxel_size)?;
-        // Activated from the averaged raw channels, as AnySplat activates its fused logits.
-        GaussianSet::activate(&vx.means, &vx.feats, 0, 0.0)?
-    };
-    let mut scene = Scene4D {
-        static_set,
-        dynamic,
-        frames,
-        water_depth,
-    };
+    let mut scene = asm.finish(water_depth)?;
     let fit = match &cfg.colour_fit {
         Some(fc) => {
             let targets: Vec<FitTarget<'_>> = observed
@@ -582,6 +570,8 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
             build_s,
         )],
         spill: None,
+        refinement: None,
+        holdout: None,
     })
 }
 
@@ -599,28 +589,13 @@ pub struct OracleScores {
 }
 
 fn psnr_of(se: f64, n: usize) -> f64 {
-    if n == 0 {
-        return f64::NAN;
-    }
-    let mse = se / n as f64;
-    if mse == 0.0 {
-        f64::INFINITY
-    } else {
-        -10.0 * mse.log10()
-    }
+    nemosplat_eval::image::psnr_of_se((se, n))
 }
 
 fn accumulate(a: &[f32], b: &[f32], mask: Option<&[bool]>, se: &mut f64, n: &mut usize) {
-    for p in 0..a.len() / 3 {
-        if mask.is_some_and(|m| !m[p]) {
-            continue;
-        }
-        for c in 0..3 {
-            let d = (a[3 * p + c] - b[3 * p + c]) as f64;
-            *se += d * d;
-        }
-        *n += 3;
-    }
+    let mut acc = (*se, *n);
+    nemosplat_eval::image::accumulate_se(a, b, mask, &mut acc);
+    (*se, *n) = acc;
 }
 
 /// Scores the reconstruction written at `pred` against `gt`.

@@ -173,6 +173,10 @@ pub struct Reconstruction {
     pub timings: Vec<(String, f64)>,
     /// Where spilled frame maps live (removed with the reconstruction).
     pub spill: Option<std::sync::Arc<SpillDir>>,
+    /// The test-time refinement's report, when it ran.
+    pub refinement: Option<crate::refinement::RefineReport>,
+    /// Held-out frames' renders and scores, when frames were held out.
+    pub holdout: Option<crate::holdout::HoldoutScores>,
 }
 
 /// `summary.json`.
@@ -187,6 +191,12 @@ pub struct Summary {
     pub novel_views: usize,
     pub timings_s: Vec<(String, f64)>,
     pub outputs: Vec<String>,
+    /// The refinement's loss curve and counts (only when it ran).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<crate::refinement::RefineReport>,
+    /// Held-out frames' scores (only when frames were held out).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub holdout: Option<crate::holdout::HoldoutMean>,
 }
 
 fn gray(v: &[f32], lo: f32, hi: f32) -> Vec<f32> {
@@ -228,178 +238,173 @@ fn nearest_frame(frames: &[FramePrediction], stamp: f64) -> usize {
     best
 }
 
-/// Writes the reconstruction to `out` (all-or-nothing).
-pub fn write(
+/// What one written frame leaves for the files written after all frames.
+struct FrameWritten {
+    /// The frame's `media.json` entry.
+    media: serde_json::Value,
+    /// The frame's contact-sheet row, for the first, middle and last frame.
+    thumbs: Option<Vec<Vec<f32>>>,
+}
+
+/// Mean of `[N, 3]` values per channel.
+fn mean3(v: &[f32]) -> [f32; 3] {
+    let n = (v.len() / 3).max(1) as f32;
+    let mut m = [0f32; 3];
+    for p in v.chunks_exact(3) {
+        for c in 0..3 {
+            m[c] += p[c] / n;
+        }
+    }
+    m
+}
+
+/// Frame `i`: its renders (`images/`, `clean/`, `static/`), the recorded frame restored, depth,
+/// confidence, masks, probabilities and medium, and its pose.
+fn write_frame(
+    writer: &mut SequenceWriter,
     rec: &Reconstruction,
-    out: &Path,
-    overwrite: Overwrite,
-    mut progress: impl FnMut(usize, usize),
-) -> Result<Summary> {
-    let t0 = Instant::now();
+    i: usize,
+    k0: Intrinsics,
+) -> Result<FrameWritten> {
     let (w, h) = (rec.width, rec.height);
-    let k0 = rec
-        .frames
-        .first()
-        .map(|f| f.intrinsics)
-        .ok_or_else(|| crate::PipelineError::Invalid("no frames".into()))?;
-    let mut meta = SequenceMeta::new(&rec.name, w, h, rec.fps, k0);
-    meta.depth = Some(DepthMeta {
-        png_metres_per_unit: 0.001,
-        water_depth: Some(rec.scene.water_depth as f64),
-        units: rec.depth_units.clone(),
-    });
-    meta.provenance = rec.provenance.clone();
-    let held_meta = {
-        let mut m = meta.clone();
-        m.name = format!("{}-heldout", rec.name);
-        m
-    };
-    let mut writer = SequenceWriter::create(out, meta, overwrite)?;
+    let f = &rec.frames[i];
     let dir = writer.staging_dir().to_path_buf();
-    let total = rec.frames.len() + rec.novel_views.len();
-    let mut thumbs = Vec::new();
-    let mut media = Vec::new();
-    for (i, f) in rec.frames.iter().enumerate() {
+    let name = frame_name(i);
+    let m = f.maps.load(w, h)?;
+    let camera = &rec.scene.frames[i].camera;
+    let r = rec.scene.render(
+        camera,
+        Content::WithDynamicOf(i),
+        Water::With,
+        Some(&m.medium),
+    )?;
+    let observed = r.observed.clone().unwrap_or_default();
+    writer.write_rgb(Layer::Images, &name, &observed)?;
+    writer.write_rgb(Layer::Clean, &name, &r.clean)?;
+    let st = rec
+        .scene
+        .render(camera, Content::StaticOnly, Water::Without, None)?;
+    writer.write_rgb(Layer::Static, &name, &st.clean)?;
+    if let Some(j) = &m.restored {
+        writer.write_rgb(Layer::Restored, &name, j)?;
+    }
+    writer.write_depth(&name, &m.depth, Some(&m.water))?;
+    if let Some(c) = &m.confidence {
+        write_f32_safetensors(
+            &dir.join("confidence").join(format!("{name}.safetensors")),
+            &[("confidence", vec![h, w], c)],
+        )?;
+    }
+    let dm: Vec<bool> = m.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
+    writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
+    writer.write_dynamic_prob(&name, &m.dynamic_prob)?;
+    if let Some((base, sem)) = &m.prompt_maps {
+        writer.write_prompt_maps(&name, base, sem)?;
+    }
+    writer.write_mask(MaskKind::Water, &name, &m.water)?;
+    writer.write_medium(&name, &m.medium)?;
+    let media = serde_json::json!({
+        "name": name, "stamp": f.stamp, "b_inf": m.medium.b_inf,
+        "beta_d_mean": mean3(&m.medium.beta_d), "beta_b_mean": mean3(&m.medium.beta_b),
+    });
+    let n = rec.frames.len();
+    let thumbs = (i == 0 || i == n / 2 || i + 1 == n).then(|| {
+        let dmax = m
+            .depth
+            .iter()
+            .zip(&m.water)
+            .filter(|(_, &wt)| !wt)
+            .map(|(&d, _)| d)
+            .fold(0.0f32, f32::max);
+        let water: Vec<f32> = m.water.iter().map(|&x| if x { 1.0 } else { 0.0 }).collect();
+        vec![
+            observed,
+            r.clean.clone(),
+            st.clean,
+            gray(&m.depth, 0.0, dmax),
+            gray(&m.dynamic_prob, 0.0, 1.0),
+            gray(&water, 0.0, 1.0),
+        ]
+    });
+    writer.push_frame(
+        FrameMeta {
+            name,
+            stamp: f.stamp,
+            b_inf: Some(f.b_inf),
+            intrinsics: (f.intrinsics != k0).then_some(f.intrinsics),
+        },
+        f.cam_from_world,
+    );
+    Ok(FrameWritten { media, thumbs })
+}
+
+/// The novel views as a nested sequence `heldout/`: each rendered with the dynamic set and the
+/// medium of the frame nearest in time.
+fn write_novel_views(
+    writer: &mut SequenceWriter,
+    rec: &Reconstruction,
+    meta: SequenceMeta,
+    k0: Intrinsics,
+    mut progress: impl FnMut(usize),
+) -> Result<()> {
+    let (w, h) = (rec.width, rec.height);
+    let mut held = writer.nested(HELDOUT_DIR, meta)?;
+    for (i, v) in rec.novel_views.iter().enumerate() {
         let name = frame_name(i);
-        let m = f.maps.load(w, h)?;
-        let r = rec.scene.render(
-            &rec.scene.frames[i].camera,
-            Content::WithDynamicOf(i),
+        let near = nearest_frame(&rec.frames, v.stamp);
+        let medium = rec.frames[near].maps.load(w, h)?.medium;
+        let full = rec.scene.render(
+            &v.camera,
+            Content::WithDynamicOf(near),
             Water::With,
-            Some(&m.medium),
+            Some(&medium),
         )?;
-        let observed = r.observed.clone().unwrap_or_default();
-        writer.write_rgb(Layer::Images, &name, &observed)?;
-        writer.write_rgb(Layer::Clean, &name, &r.clean)?;
-        let st = rec.scene.render(
-            &rec.scene.frames[i].camera,
-            Content::StaticOnly,
-            Water::Without,
-            None,
+        held.write_rgb(
+            Layer::Images,
+            &name,
+            &full.observed.clone().unwrap_or_default(),
         )?;
-        writer.write_rgb(Layer::Static, &name, &st.clean)?;
-        if let Some(j) = &m.restored {
-            writer.write_rgb(Layer::Restored, &name, j)?;
-        }
-        writer.write_depth(&name, &m.depth, Some(&m.water))?;
-        if let Some(c) = &m.confidence {
-            write_f32_safetensors(
-                &dir.join("confidence").join(format!("{name}.safetensors")),
-                &[("confidence", vec![h, w], c)],
-            )?;
-        }
-        let dm: Vec<bool> = m.dynamic_prob.iter().map(|&p| p >= rec.tau).collect();
-        writer.write_mask(MaskKind::Dynamic, &name, &dm)?;
-        writer.write_dynamic_prob(&name, &m.dynamic_prob)?;
-        if let Some((base, sem)) = &m.prompt_maps {
-            writer.write_prompt_maps(&name, base, sem)?;
-        }
-        writer.write_mask(MaskKind::Water, &name, &m.water)?;
-        writer.write_medium(&name, &m.medium)?;
-        let mean3 = |v: &[f32]| {
-            let n = (v.len() / 3).max(1) as f32;
-            let mut m = [0f32; 3];
-            for p in v.chunks_exact(3) {
-                for c in 0..3 {
-                    m[c] += p[c] / n;
-                }
-            }
-            m
+        held.write_rgb(Layer::Clean, &name, &full.clean)?;
+        let st = rec
+            .scene
+            .render(&v.camera, Content::StaticOnly, Water::Without, None)?;
+        held.write_rgb(Layer::Static, &name, &st.clean)?;
+        let k = Intrinsics {
+            fx: v.camera.fx as f64,
+            fy: v.camera.fy as f64,
+            cx: v.camera.cx as f64,
+            cy: v.camera.cy as f64,
         };
-        media.push(serde_json::json!({
-            "name": name, "stamp": f.stamp, "b_inf": m.medium.b_inf,
-            "beta_d_mean": mean3(&m.medium.beta_d), "beta_b_mean": mean3(&m.medium.beta_b),
-        }));
-        if i == 0 || i == rec.frames.len() / 2 || i + 1 == rec.frames.len() {
-            let dmax = m
-                .depth
-                .iter()
-                .zip(&m.water)
-                .filter(|(_, &wt)| !wt)
-                .map(|(&d, _)| d)
-                .fold(0.0f32, f32::max);
-            thumbs.push(vec![
-                observed,
-                r.clean.clone(),
-                st.clean,
-                gray(&m.depth, 0.0, dmax),
-                gray(&m.dynamic_prob, 0.0, 1.0),
-                gray(
-                    &m.water
-                        .iter()
-                        .map(|&x| if x { 1.0 } else { 0.0 })
-                        .collect::<Vec<_>>(),
-                    0.0,
-                    1.0,
-                ),
-            ]);
-        }
-        writer.push_frame(
+        let m = v.camera.cam_from_world.map(|r| r.map(|x| x as f64));
+        held.push_frame(
             FrameMeta {
                 name,
-                stamp: f.stamp,
-                b_inf: Some(f.b_inf),
-                intrinsics: (f.intrinsics != k0).then_some(f.intrinsics),
+                stamp: v.stamp,
+                b_inf: Some(medium.b_inf),
+                intrinsics: (k != k0).then_some(k),
             },
-            f.cam_from_world,
+            m,
         );
-        progress(i + 1, total);
+        progress(i + 1);
     }
-    if !rec.novel_views.is_empty() {
-        let mut held = writer.nested(HELDOUT_DIR, held_meta)?;
-        for (i, v) in rec.novel_views.iter().enumerate() {
-            let name = frame_name(i);
-            let near = nearest_frame(&rec.frames, v.stamp);
-            let medium = rec.frames[near].maps.load(w, h)?.medium;
-            let full = rec.scene.render(
-                &v.camera,
-                Content::WithDynamicOf(near),
-                Water::With,
-                Some(&medium),
-            )?;
-            held.write_rgb(
-                Layer::Images,
-                &name,
-                &full.observed.clone().unwrap_or_default(),
-            )?;
-            held.write_rgb(Layer::Clean, &name, &full.clean)?;
-            let st = rec
-                .scene
-                .render(&v.camera, Content::StaticOnly, Water::Without, None)?;
-            held.write_rgb(Layer::Static, &name, &st.clean)?;
-            let k = Intrinsics {
-                fx: v.camera.fx as f64,
-                fy: v.camera.fy as f64,
-                cx: v.camera.cx as f64,
-                cy: v.camera.cy as f64,
-            };
-            let m = v.camera.cam_from_world.map(|r| r.map(|x| x as f64));
-            held.push_frame(
-                FrameMeta {
-                    name,
-                    stamp: v.stamp,
-                    b_inf: Some(medium.b_inf),
-                    intrinsics: (k != k0).then_some(k),
-                },
-                m,
-            );
-            progress(rec.frames.len() + i + 1, total);
-        }
-        held.finish()?;
-    }
-    // Gaussians: static, per frame dynamic, and one 4D file.
-    let sd = dir.join("scene");
+    held.finish()?;
+    Ok(())
+}
+
+/// `scene/static.ply`, `scene/dynamic/NNNNNN.ply` and `scene/scene4d.ply` (every Gaussian with a
+/// temporal centre and scale, static ones timeless).
+fn write_scene_plys(sd: &Path, scene: &Scene4D) -> Result<()> {
     let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| -> Result<()> {
         let bytes = encode_ply_with(g, PlyFormat::BinaryLittleEndian, &[])
             .map_err(nemosplat_scene::SceneError::from)?;
         Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
     };
-    ply(&sd.join("static.ply"), &rec.scene.static_set.to_splat())?;
-    let mut all = rec.scene.static_set.clone();
-    let n_frames = rec.frames.len().max(1) as f32;
-    let mut t_center = vec![0.5f32; rec.scene.static_set.len()];
-    let mut t_scale = vec![1e6f32; rec.scene.static_set.len()];
-    for (i, d) in rec.scene.dynamic.iter().enumerate() {
+    ply(&sd.join("static.ply"), &scene.static_set.to_splat())?;
+    let mut all = scene.static_set.clone();
+    let n_frames = scene.dynamic.len().max(1) as f32;
+    let mut t_center = vec![0.5f32; scene.static_set.len()];
+    let mut t_scale = vec![1e6f32; scene.static_set.len()];
+    for (i, d) in scene.dynamic.iter().enumerate() {
         ply(
             &sd.join("dynamic").join(format!("{}.ply", frame_name(i))),
             &d.to_splat(),
@@ -415,19 +420,19 @@ pub fn write(
     )
     .map_err(nemosplat_scene::SceneError::from)?;
     nemosplat_data::io::write_atomic(&sd.join("scene4d.ply"), &ply4)?;
-    let media_json = serde_json::to_vec_pretty(
-        &serde_json::json!({ "frames": media, "units": format!("1/{}", rec.depth_units) }),
-    )
-    .map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
-    nemosplat_data::io::write_atomic(&dir.join("media.json"), &media_json)?;
-    let (sheet, sw, sh) = contact_sheet(&thumbs, w, h);
-    if sw > 0 {
-        write_rgb_png(&dir.join("report").join("contact.png"), &sheet, sw, sh)?;
-    }
-    let (ns, nd) = rec.scene.counts();
-    let mut timings = rec.timings.clone();
-    timings.push(("write".into(), t0.elapsed().as_secs_f64()));
-    let outputs: Vec<String> = [
+    Ok(())
+}
+
+/// Pretty JSON of `value`, written atomically.
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
+    let bytes = serde_json::to_vec_pretty(value)
+        .map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
+    Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
+}
+
+/// The outputs `summary.json` lists: the fixed ones, then the optional ones present in `dir`.
+fn output_list(dir: &Path, rec: &Reconstruction) -> Vec<String> {
+    const FIXED: [&str; 16] = [
         "images/",
         "clean/",
         "static/",
@@ -444,33 +449,125 @@ pub fn write(
         "media.json",
         "summary.json",
         "report.md",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(
-        dir.join("confidence")
-            .is_dir()
-            .then(|| "confidence/".to_string()),
-    )
-    .chain(
-        dir.join("restored")
-            .is_dir()
-            .then(|| "restored/".to_string()),
-    )
-    .chain(
-        dir.join("masks/semantic_prob")
-            .is_dir()
-            .then(|| {
-                [
-                    "masks/dynamic_base_prob/".to_string(),
-                    "masks/semantic_prob/".to_string(),
-                ]
-            })
-            .into_iter()
-            .flatten(),
-    )
-    .chain((!rec.novel_views.is_empty()).then(|| "heldout/".to_string()))
-    .collect();
+    ];
+    let mut out: Vec<String> = FIXED.iter().map(|s| s.to_string()).collect();
+    for opt in ["confidence/", "restored/"] {
+        if dir.join(opt).is_dir() {
+            out.push(opt.into());
+        }
+    }
+    if dir.join("masks/semantic_prob").is_dir() {
+        out.push("masks/dynamic_base_prob/".into());
+        out.push("masks/semantic_prob/".into());
+    }
+    if !rec.novel_views.is_empty() {
+        out.push("heldout/".into());
+    }
+    if rec.holdout.is_some() {
+        out.push("holdout/".into());
+    }
+    out
+}
+
+/// `holdout/NNNNNN.png` (named by frame index) and `holdout/metrics.json`.
+fn write_holdout(dir: &Path, rec: &Reconstruction) -> Result<()> {
+    let Some(h) = &rec.holdout else {
+        return Ok(());
+    };
+    for (i, img) in &h.renders {
+        write_rgb_png(
+            &dir.join("holdout").join(format!("{i:06}.png")),
+            img,
+            rec.width,
+            rec.height,
+        )?;
+    }
+    let v = serde_json::to_value(h).map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
+    write_json(&dir.join("holdout").join("metrics.json"), &v)
+}
+
+/// `report.md`: counts, the contact sheet and the phase times.
+fn write_report(dir: &Path, rec: &Reconstruction, summary: &Summary) -> Result<()> {
+    let mut md = format!(
+        "# Reconstruction `{}`\n\n{} frames at {}x{}; {} static Gaussians, {:.0} dynamic per frame on average; {} novel views.\n\n",
+        rec.name,
+        summary.frames,
+        summary.width,
+        summary.height,
+        summary.static_gaussians,
+        summary.dynamic_gaussians_mean,
+        summary.novel_views
+    );
+    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, rendered J_GS, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
+    for (p, s) in &summary.timings_s {
+        md.push_str(&format!("| {p} | {s:.2} |\n"));
+    }
+    md.push_str(&format!("\nProvenance: `{}`\n", rec.provenance));
+    Ok(nemosplat_data::io::write_atomic(
+        &dir.join("report.md"),
+        md.as_bytes(),
+    )?)
+}
+
+/// The dataset metadata of the reconstruction and of its novel views.
+fn sequence_metas(rec: &Reconstruction, k0: Intrinsics) -> (SequenceMeta, SequenceMeta) {
+    let mut meta = SequenceMeta::new(&rec.name, rec.width, rec.height, rec.fps, k0);
+    meta.depth = Some(DepthMeta {
+        png_metres_per_unit: 0.001,
+        water_depth: Some(rec.scene.water_depth as f64),
+        units: rec.depth_units.clone(),
+    });
+    meta.provenance = rec.provenance.clone();
+    let mut held = meta.clone();
+    held.name = format!("{}-heldout", rec.name);
+    (meta, held)
+}
+
+/// Writes the reconstruction to `out` (all-or-nothing).
+pub fn write(
+    rec: &Reconstruction,
+    out: &Path,
+    overwrite: Overwrite,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Summary> {
+    let t0 = Instant::now();
+    let (w, h) = (rec.width, rec.height);
+    let k0 = rec
+        .frames
+        .first()
+        .map(|f| f.intrinsics)
+        .ok_or_else(|| crate::PipelineError::Invalid("no frames".into()))?;
+    let (meta, held_meta) = sequence_metas(rec, k0);
+    let mut writer = SequenceWriter::create(out, meta, overwrite)?;
+    let dir = writer.staging_dir().to_path_buf();
+    let total = rec.frames.len() + rec.novel_views.len();
+    let mut thumbs = Vec::new();
+    let mut media = Vec::new();
+    for i in 0..rec.frames.len() {
+        let fw = write_frame(&mut writer, rec, i, k0)?;
+        media.push(fw.media);
+        thumbs.extend(fw.thumbs);
+        progress(i + 1, total);
+    }
+    if !rec.novel_views.is_empty() {
+        let done = rec.frames.len();
+        write_novel_views(&mut writer, rec, held_meta, k0, |i| {
+            progress(done + i, total)
+        })?;
+    }
+    write_scene_plys(&dir.join("scene"), &rec.scene)?;
+    write_holdout(&dir, rec)?;
+    write_json(
+        &dir.join("media.json"),
+        &serde_json::json!({ "frames": media, "units": format!("1/{}", rec.depth_units) }),
+    )?;
+    let (sheet, sw, sh) = contact_sheet(&thumbs, w, h);
+    if sw > 0 {
+        write_rgb_png(&dir.join("report").join("contact.png"), &sheet, sw, sh)?;
+    }
+    let (ns, nd) = rec.scene.counts();
+    let mut timings = rec.timings.clone();
+    timings.push(("write".into(), t0.elapsed().as_secs_f64()));
     let summary = Summary {
         name: rec.name.clone(),
         frames: rec.frames.len(),
@@ -479,24 +576,16 @@ pub fn write(
         static_gaussians: ns,
         dynamic_gaussians_mean: nd.iter().sum::<usize>() as f64 / nd.len().max(1) as f64,
         novel_views: rec.novel_views.len(),
-        timings_s: timings.clone(),
-        outputs,
+        timings_s: timings,
+        outputs: output_list(&dir, rec),
+        refinement: rec.refinement.clone(),
+        holdout: rec.holdout.as_ref().map(|h| h.mean.clone()),
     };
-    let sj = serde_json::to_vec_pretty(
+    write_json(
+        &dir.join("summary.json"),
         &serde_json::json!({ "summary": summary, "provenance": rec.provenance }),
-    )
-    .map_err(|e| crate::PipelineError::Invalid(e.to_string()))?;
-    nemosplat_data::io::write_atomic(&dir.join("summary.json"), &sj)?;
-    let mut md = format!(
-        "# Reconstruction `{}`\n\n{} frames at {}x{}; {} static Gaussians, {:.0} dynamic per frame on average; {} novel views.\n\n",
-        rec.name, summary.frames, w, h, ns, summary.dynamic_gaussians_mean, summary.novel_views
-    );
-    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, rendered J_GS, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
-    for (p, s) in &timings {
-        md.push_str(&format!("| {p} | {s:.2} |\n"));
-    }
-    md.push_str(&format!("\nProvenance: `{}`\n", rec.provenance));
-    nemosplat_data::io::write_atomic(&dir.join("report.md"), md.as_bytes())?;
+    )?;
+    write_report(&dir, rec, &summary)?;
     let _: PathBuf = writer.finish()?;
     Ok(summary)
 }

@@ -138,6 +138,9 @@ impl GaussianSet {
 
     /// Appends another set of the same SH degree.
     pub fn extend(&mut self, o: &GaussianSet) -> Result<()> {
+        if o.is_empty() {
+            return Ok(());
+        }
         if self.is_empty() {
             self.sh_degree = o.sh_degree;
         } else if o.sh_degree != self.sh_degree {
@@ -169,6 +172,33 @@ impl GaussianSet {
                 .extend_from_slice(&self.rotations_xyzw[4 * i..4 * i + 4]);
             s.harmonics
                 .extend_from_slice(&self.harmonics[3 * k * i..3 * k * (i + 1)]);
+        }
+        s
+    }
+
+    /// The inverse of [`Self::to_splat`]: activated values of the rasterizer's raw parameters
+    /// (quaternions normalised, xyzw; SH channel-major).
+    pub fn from_splat(g: &Gaussians<f32>) -> GaussianSet {
+        let k = g.num_coeffs();
+        let mut s = GaussianSet {
+            means: g.means.clone(),
+            sh_degree: g.sh_degree,
+            ..Default::default()
+        };
+        s.opacities = g.opacity_logits.iter().map(|&x| sigmoid(x)).collect();
+        s.scales = g.log_scales.iter().map(|&x| x.exp()).collect();
+        for q in g.quats_wxyz.chunks_exact(4) {
+            let n = (q.iter().map(|v| v * v).sum::<f32>()).sqrt().max(1e-12);
+            s.rotations_xyzw
+                .extend_from_slice(&[q[1] / n, q[2] / n, q[3] / n, q[0] / n]);
+        }
+        s.harmonics = Vec::with_capacity(3 * k * g.len());
+        for h in g.sh.chunks_exact(3 * k) {
+            for c in 0..3 {
+                for j in 0..k {
+                    s.harmonics.push(h[3 * j + c]);
+                }
+            }
         }
         s
     }

@@ -52,6 +52,19 @@ pub struct Rendered {
     pub depth: Vec<f32>,
 }
 
+/// How the formation model meets the rasterizer's partial coverage.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Composite {
+    /// The feed-forward convention: the expected depth where the alpha is at least one half,
+    /// `water_depth` elsewhere, the whole pixel through the medium at that depth.
+    #[default]
+    Threshold,
+    /// The test-time refinement's: the covered part `alpha` of the ray meets the surface at the
+    /// expected depth, the rest is open water, `I = rgb e^{-beta_D z} + B_inf (1 - alpha
+    /// e^{-beta_B z})` (`rgb` premultiplied); a ray that meets nothing is exactly `B_inf`.
+    Coverage,
+}
+
 /// The scene.
 #[derive(Clone, Debug)]
 pub struct Scene4D {
@@ -59,6 +72,7 @@ pub struct Scene4D {
     pub dynamic: Vec<GaussianSet>,
     pub frames: Vec<SceneFrame>,
     pub water_depth: f32,
+    pub composite: Composite,
 }
 
 impl Scene4D {
@@ -90,7 +104,10 @@ impl Scene4D {
                 let m = medium.ok_or_else(|| {
                     SceneError::Invalid("rendering with water needs a medium".into())
                 })?;
-                Some(form(&r.rgb, &depth, m)?)
+                Some(match self.composite {
+                    Composite::Threshold => form(&r.rgb, &depth, m)?,
+                    Composite::Coverage => form_coverage(&r.rgb, &r.alpha, &r.depth_expected, m)?,
+                })
             }
         };
         Ok(Rendered {
@@ -123,4 +140,31 @@ impl Scene4D {
             self.dynamic.iter().map(|d| d.len()).collect(),
         )
     }
+}
+
+/// [`Composite::Coverage`]: `rgb: [H, W, 3]` premultiplied, `alpha`, `depth: [H, W]` expected.
+pub fn form_coverage(rgb: &[f32], alpha: &[f32], depth: &[f32], m: &Medium) -> Result<Vec<f32>> {
+    m.validate()?;
+    let n = m.width * m.height;
+    if rgb.len() != 3 * n || alpha.len() != n || depth.len() != n {
+        return Err(SceneError::Invalid(format!(
+            "coverage formation: {} / {} / {} values for a {}x{} medium",
+            rgb.len(),
+            alpha.len(),
+            depth.len(),
+            m.width,
+            m.height
+        )));
+    }
+    let mut out = vec![0f32; 3 * n];
+    for p in 0..n {
+        let z = depth[p].max(0.0);
+        for c in 0..3 {
+            let k = 3 * p + c;
+            let ed = (-m.beta_d[k] * z).exp();
+            let eb = (-m.beta_b[k] * z).exp();
+            out[k] = rgb[k] * ed + m.b_inf[c] * (1.0 - alpha[p] * eb);
+        }
+    }
+    Ok(out)
 }

@@ -65,6 +65,7 @@ fn scene(seed: u64) -> Scene4D {
         dynamic: vec![GaussianSet::default(), fish],
         frames,
         water_depth: 100.0,
+        composite: Default::default(),
     }
 }
 

@@ -90,6 +90,27 @@ impl<T: Real> Camera<T> {
         }
     }
 
+    /// A camera from f64 intrinsics `[fx, fy, cx, cy]` and pose, with gsplat's near and far
+    /// planes: how reconstructions and datasets, which store poses in f64, make the renderer's.
+    pub fn from_parts(
+        width: usize,
+        height: usize,
+        k: [f64; 4],
+        cam_from_world: [[f64; 4]; 4],
+    ) -> Self {
+        Camera {
+            width,
+            height,
+            fx: T::c(k[0]),
+            fy: T::c(k[1]),
+            cx: T::c(k[2]),
+            cy: T::c(k[3]),
+            near: T::c(DEFAULT_NEAR),
+            far: T::c(DEFAULT_FAR),
+            cam_from_world: cast4(&cam_from_world),
+        }
+    }
+
     /// Identity pose camera looking down +z with the principal point at the image centre.
     pub fn looking_forward(width: usize, height: usize, focal: T) -> Self {
         let mut m = [[T::zero(); 4]; 4];

@@ -615,15 +615,7 @@ impl RestoreAcc {
         Ok(())
     }
     fn psnr(se: f64, n: usize) -> f64 {
-        if n == 0 {
-            return f64::NAN;
-        }
-        let mse = se / (3 * n) as f64;
-        if mse == 0.0 {
-            f64::INFINITY
-        } else {
-            -10.0 * mse.log10()
-        }
+        nemosplat_eval::image::psnr_of_se((se, 3 * n))
     }
 }
 

@@ -1,0 +1,289 @@
+//! The refinement's per-frame objective and its vector-Jacobian product, over plain slices and
+//! generic over the scalar (f32 to run, f64 for the finite-difference tests):
+//!
+//! - the formation model on the rasterizer's outputs (paper, Eq. underwater_formation), with
+//!   coverage: a pixel whose rays meet surfaces with accumulated opacity `alpha` at expected depth
+//!   `z` and the rest open water renders `I = rgb e^{-beta_D z} + B_inf (1 - alpha e^{-beta_B z})`
+//!   (`rgb` is the rasterizer's alpha-premultiplied colour), so a ray that meets nothing renders
+//!   exactly `B_inf`;
+//! - the rendering loss `(1 - lambda) L1 + lambda (1 - SSIM)` of 3DGS (Kerbl et al. 2023, 11-tap
+//!   Gaussian window, sigma 1.5, zero padding, the map averaged);
+//! - `L_dc` as a scale-invariant log-depth prior to the network's depth (Eigen et al. 2014 with
+//!   lambda 1: the variance of the log ratio), since the network's depth has no metric scale.
+
+use nemosplat_splat::Real;
+use rayon::prelude::*;
+
+/// SSIM's constants for data range 1.
+const C1: f64 = 0.01 * 0.01;
+const C2: f64 = 0.03 * 0.03;
+
+/// The 11-tap Gaussian window (sigma 1.5), normalised to sum 1.
+fn window<T: Real>() -> [T; 11] {
+    let mut w = [0f64; 11];
+    for (i, v) in w.iter_mut().enumerate() {
+        let d = i as f64 - 5.0;
+        *v = (-d * d / (2.0 * 1.5 * 1.5)).exp();
+    }
+    let s: f64 = w.iter().sum();
+    w.map(|v| T::c(v / s))
+}
+
+/// Separable 'same' blur of a `[H, W]` plane with zero padding. The window is symmetric, so
+/// this linear map is its own adjoint (what the SSIM backward relies on).
+pub fn blur<T: Real>(x: &[T], w: usize, h: usize) -> Vec<T> {
+    let k = window::<T>();
+    let mut tmp = vec![T::zero(); w * h];
+    tmp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (xx, o) in row.iter_mut().enumerate() {
+            let mut s = T::zero();
+            for (t, &kv) in k.iter().enumerate() {
+                let xi = xx as isize + t as isize - 5;
+                if xi >= 0 && (xi as usize) < w {
+                    s = s + kv * x[y * w + xi as usize];
+                }
+            }
+            *o = s;
+        }
+    });
+    let mut out = vec![T::zero(); w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (t, &kv) in k.iter().enumerate() {
+            let yi = y as isize + t as isize - 5;
+            if yi < 0 || yi as usize >= h {
+                continue;
+            }
+            let src = &tmp[yi as usize * w..(yi as usize + 1) * w];
+            for (o, &v) in row.iter_mut().zip(src) {
+                *o = *o + kv * v;
+            }
+        }
+    });
+    out
+}
+
+/// Mean SSIM of `x` against `y` (`[H, W, 3]`) and its gradient with respect to `x`.
+pub fn ssim_with_grad<T: Real>(x: &[T], y: &[T], w: usize, h: usize) -> (T, Vec<T>) {
+    let n = w * h;
+    let per: Vec<(T, Vec<T>)> = (0..3usize)
+        .into_par_iter()
+        .map(|c| ssim_channel(x, y, c, w, h))
+        .collect();
+    let mut grad = vec![T::zero(); 3 * n];
+    let mut total = T::zero();
+    for (c, (s, g)) in per.into_iter().enumerate() {
+        total = total + s;
+        for p in 0..n {
+            grad[3 * p + c] = g[p];
+        }
+    }
+    (total / T::c((3 * n) as f64), grad)
+}
+
+/// Channel `c`'s SSIM sum over the map and the gradient of the mean over all `3 H W` entries.
+fn ssim_channel<T: Real>(x: &[T], y: &[T], c: usize, w: usize, h: usize) -> (T, Vec<T>) {
+    let n = w * h;
+    let (c1, c2) = (T::c(C1), T::c(C2));
+    let two = T::c(2.0);
+    let u = T::one() / T::c((3 * n) as f64);
+    let xc: Vec<T> = (0..n).map(|p| x[3 * p + c]).collect();
+    let yc: Vec<T> = (0..n).map(|p| y[3 * p + c]).collect();
+    let sq = |a: &[T], b: &[T]| -> Vec<T> { a.iter().zip(b).map(|(&u, &v)| u * v).collect() };
+    let mx = blur(&xc, w, h);
+    let my = blur(&yc, w, h);
+    let exx = blur(&sq(&xc, &xc), w, h);
+    let eyy = blur(&sq(&yc, &yc), w, h);
+    let exy = blur(&sq(&xc, &yc), w, h);
+    let mut total = T::zero();
+    let mut m1 = vec![T::zero(); n];
+    let mut m2 = vec![T::zero(); n];
+    let mut m3 = vec![T::zero(); n];
+    for p in 0..n {
+        let (ux, uy) = (mx[p], my[p]);
+        let a1 = two * ux * uy + c1;
+        let a2 = two * (exy[p] - ux * uy) + c2;
+        let b1 = ux * ux + uy * uy + c1;
+        let b2 = (exx[p] - ux * ux) + (eyy[p] - uy * uy) + c2;
+        let s = a1 * a2 / (b1 * b2);
+        total = total + s;
+        // d S / d mu_x, d S / d E[x^2], d S / d E[xy] (mu_y and E[y^2] fixed), times 1 / (3 n).
+        m1[p] = u * s * (two * uy / a1 - two * uy / a2 - two * ux / b1 + two * ux / b2);
+        m2[p] = u * (-s / b2);
+        m3[p] = u * (s * two / a2);
+    }
+    // mu_x = G x, E[x^2] = G x^2, E[xy] = G (x y), with G self-adjoint.
+    let (g1, g2, g3) = (blur(&m1, w, h), blur(&m2, w, h), blur(&m3, w, h));
+    let grad = (0..n)
+        .map(|p| g1[p] + two * xc[p] * g2[p] + yc[p] * g3[p])
+        .collect();
+    (total, grad)
+}
+
+/// One frame's medium as the objective sees it: per pixel `beta_D`, `beta_B` (`[H, W, 3]`) and
+/// the frame's `B_inf`.
+#[derive(Clone, Debug)]
+pub struct MediumView<'a, T> {
+    pub beta_d: &'a [T],
+    pub beta_b: &'a [T],
+    pub b_inf: [T; 3],
+}
+
+/// The rasterizer's outputs the objective reads, `[H, W, 3]` and `[H, W]`.
+#[derive(Clone, Debug)]
+pub struct Rendered<'a, T> {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: &'a [T],
+    pub alpha: &'a [T],
+    pub depth_expected: &'a [T],
+}
+
+/// `I = rgb e^{-beta_D z} + B_inf (1 - alpha e^{-beta_B z})`, `[H, W, 3]`.
+pub fn compose<T: Real>(r: &Rendered<'_, T>, m: &MediumView<'_, T>) -> Vec<T> {
+    let n = r.width * r.height;
+    let mut out = vec![T::zero(); 3 * n];
+    for p in 0..n {
+        let z = r.depth_expected[p].max(T::zero());
+        for c in 0..3 {
+            let k = 3 * p + c;
+            let ed = (-m.beta_d[k] * z).exp();
+            let eb = (-m.beta_b[k] * z).exp();
+            out[k] = r.rgb[k] * ed + m.b_inf[c] * (T::one() - r.alpha[p] * eb);
+        }
+    }
+    out
+}
+
+/// Weights and options of the per-frame objective.
+#[derive(Clone, Copy, Debug)]
+pub struct ObjectiveWeights {
+    /// D-SSIM's share of the rendering loss (3DGS: 0.2).
+    pub dssim: f64,
+    /// Weight of the scale-invariant log-depth prior.
+    pub depth: f64,
+}
+
+/// The per-frame loss and its gradients with respect to the rasterizer's outputs and the medium.
+#[derive(Clone, Debug)]
+pub struct FrameLoss<T> {
+    pub loss: f64,
+    pub l1: f64,
+    pub ssim: f64,
+    pub depth: f64,
+    /// `[H, W, 3]`
+    pub d_rgb: Vec<T>,
+    /// `[H, W]`
+    pub d_alpha: Vec<T>,
+    /// `[H, W]`
+    pub d_depth_expected: Vec<T>,
+    /// `[H, W, 3]`
+    pub d_beta_d: Vec<T>,
+    /// `[H, W, 3]`
+    pub d_beta_b: Vec<T>,
+    pub d_b_inf: [T; 3],
+}
+
+/// Pixels the depth prior reads: surface (alpha >= 0.5) with a positive depth on both sides.
+fn depth_pixels<T: Real>(r: &Rendered<'_, T>, prior: &[T]) -> Vec<usize> {
+    (0..r.width * r.height)
+        .filter(|&p| {
+            r.alpha[p] >= T::c(0.5) && r.depth_expected[p] > T::c(1e-6) && prior[p] > T::c(1e-6)
+        })
+        .collect()
+}
+
+/// The loss of frame `r` against `target: [H, W, 3]` through medium `m`, with the depth prior
+/// `prior: [H, W]` (<= 0 where the network saw no surface), and its vector-Jacobian product.
+pub fn frame_loss<T: Real>(
+    r: &Rendered<'_, T>,
+    m: &MediumView<'_, T>,
+    target: &[T],
+    prior: &[T],
+    wts: &ObjectiveWeights,
+) -> FrameLoss<T> {
+    let n = r.width * r.height;
+    let pred = compose(r, m);
+    let lam = T::c(wts.dssim);
+    // d L / d I for the L1 part.
+    let inv = T::one() / T::c((3 * n) as f64);
+    let mut l1 = 0.0;
+    let mut g: Vec<T> = pred
+        .iter()
+        .zip(target)
+        .map(|(&a, &b)| {
+            let d = a - b;
+            l1 += d.abs().f64();
+            let s = if d > T::zero() {
+                T::one()
+            } else if d < T::zero() {
+                -T::one()
+            } else {
+                T::zero()
+            };
+            (T::one() - lam) * s * inv
+        })
+        .collect();
+    l1 /= (3 * n) as f64;
+    let mut ssim = 1.0;
+    if wts.dssim > 0.0 {
+        let (s, gs) = ssim_with_grad(&pred, target, r.width, r.height);
+        ssim = s.f64();
+        for (gi, &v) in g.iter_mut().zip(&gs) {
+            *gi = *gi - lam * v;
+        }
+    }
+    let mut out = FrameLoss {
+        loss: (1.0 - wts.dssim) * l1 + wts.dssim * (1.0 - ssim),
+        l1,
+        ssim,
+        depth: 0.0,
+        d_rgb: vec![T::zero(); 3 * n],
+        d_alpha: vec![T::zero(); n],
+        d_depth_expected: vec![T::zero(); n],
+        d_beta_d: vec![T::zero(); 3 * n],
+        d_beta_b: vec![T::zero(); 3 * n],
+        d_b_inf: [T::zero(); 3],
+    };
+    for p in 0..n {
+        let zr = r.depth_expected[p];
+        let z = zr.max(T::zero());
+        let a = r.alpha[p];
+        let mut dz = T::zero();
+        for c in 0..3 {
+            let k = 3 * p + c;
+            let (bd, bb, b) = (m.beta_d[k], m.beta_b[k], m.b_inf[c]);
+            let ed = (-bd * z).exp();
+            let eb = (-bb * z).exp();
+            let gk = g[k];
+            out.d_rgb[k] = gk * ed;
+            out.d_alpha[p] = out.d_alpha[p] - gk * b * eb;
+            dz = dz + gk * (-bd * r.rgb[k] * ed + b * a * bb * eb);
+            out.d_beta_d[k] = gk * (-z * r.rgb[k] * ed);
+            out.d_beta_b[k] = gk * (b * a * z * eb);
+            out.d_b_inf[c] = out.d_b_inf[c] + gk * (T::one() - a * eb);
+        }
+        if zr > T::zero() {
+            out.d_depth_expected[p] = dz;
+        }
+    }
+    if wts.depth > 0.0 {
+        let px = depth_pixels(r, prior);
+        if px.len() > 1 {
+            let d: Vec<T> = px
+                .iter()
+                .map(|&p| r.depth_expected[p].ln() - prior[p].ln())
+                .collect();
+            let k = T::c(px.len() as f64);
+            let mean = d.iter().copied().sum::<T>() / k;
+            let var = d.iter().map(|&v| (v - mean) * (v - mean)).sum::<T>() / k;
+            out.depth = var.f64();
+            out.loss += wts.depth * out.depth;
+            let wd = T::c(wts.depth);
+            for (&p, &v) in px.iter().zip(&d) {
+                out.d_depth_expected[p] = out.d_depth_expected[p]
+                    + wd * T::c(2.0) * (v - mean) / (k * r.depth_expected[p]);
+            }
+        }
+    }
+    out
+}

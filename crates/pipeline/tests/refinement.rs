@@ -1,0 +1,553 @@
+//! The test-time refinement's gradients against central finite differences in f64 (objective:
+//! formation model with coverage, L1 + D-SSIM, depth prior; medium field; focal length; pose
+//! increment), its SSIM against the metrics crate's 3DGS SSIM, and option checks.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken inputs
+
+use nemosplat_pipeline::refinement::medium_field::MediumField;
+use nemosplat_pipeline::refinement::objective::{
+    blur, frame_loss, ssim_with_grad, MediumView, ObjectiveWeights, Rendered,
+};
+use nemosplat_pipeline::refinement::{
+    apply_left, focal_grad, fuse_evidence, resize_area, Holdout, RefineConfig,
+};
+use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn rnd(rng: &mut ChaCha8Rng, n: usize, lo: f64, hi: f64) -> Vec<f64> {
+    (0..n).map(|_| rng.gen_range(lo..hi)).collect()
+}
+
+/// A small random frame: rasterizer outputs, medium, target and depth prior, all f64.
+struct Case {
+    w: usize,
+    h: usize,
+    rgb: Vec<f64>,
+    alpha: Vec<f64>,
+    depth: Vec<f64>,
+    bd: Vec<f64>,
+    bb: Vec<f64>,
+    b: [f64; 3],
+    target: Vec<f64>,
+    prior: Vec<f64>,
+}
+
+fn case(seed: u64) -> Case {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (w, h) = (13, 9);
+    let n = w * h;
+    let alpha = rnd(&mut rng, n, 0.05, 0.99);
+    let rgb: Vec<f64> = rnd(&mut rng, 3 * n, 0.0, 1.0)
+        .iter()
+        .enumerate()
+        .map(|(k, v)| v * alpha[k / 3])
+        .collect();
+    let mut prior = rnd(&mut rng, n, 0.5, 3.0);
+    prior[3] = 0.0; // open water in the prior
+    Case {
+        w,
+        h,
+        rgb,
+        depth: rnd(&mut rng, n, 0.5, 4.0),
+        alpha,
+        bd: rnd(&mut rng, 3 * n, 0.05, 0.8),
+        bb: rnd(&mut rng, 3 * n, 0.05, 0.8),
+        b: [0.1, 0.35, 0.5],
+        target: rnd(&mut rng, 3 * n, 0.0, 1.0),
+        prior,
+    }
+}
+
+fn loss_of(c: &Case, wts: &ObjectiveWeights) -> f64 {
+    let r = Rendered {
+        width: c.w,
+        height: c.h,
+        rgb: &c.rgb,
+        alpha: &c.alpha,
+        depth_expected: &c.depth,
+    };
+    let m = MediumView {
+        beta_d: &c.bd,
+        beta_b: &c.bb,
+        b_inf: c.b,
+    };
+    frame_loss(&r, &m, &c.target, &c.prior, wts).loss
+}
+
+/// Central differences of `loss_of` along each entry of one input, against the analytic
+/// gradient, relative to the gradient's scale.
+fn check(name: &str, c: &Case, wts: &ObjectiveWeights, pick: fn(&mut Case) -> &mut Vec<f64>, analytic: &[f64]) {
+    let eps = 1e-6;
+    let mut worst = 0.0f64;
+    let scale = analytic.iter().fold(1e-12f64, |a, &b| a.max(b.abs()));
+    let n = pick(&mut case(0)).len();
+    for k in (0..n).step_by(7) {
+        let mut a = Case { ..clone_case(c) };
+        pick(&mut a)[k] += eps;
+        let mut b = clone_case(c);
+        pick(&mut b)[k] -= eps;
+        let fd = (loss_of(&a, wts) - loss_of(&b, wts)) / (2.0 * eps);
+        worst = worst.max((fd - analytic[k]).abs() / scale);
+    }
+    assert!(worst < 1e-4, "{name}: worst relative error {worst:e}");
+}
+
+fn clone_case(c: &Case) -> Case {
+    Case {
+        w: c.w,
+        h: c.h,
+        rgb: c.rgb.clone(),
+        alpha: c.alpha.clone(),
+        depth: c.depth.clone(),
+        bd: c.bd.clone(),
+        bb: c.bb.clone(),
+        b: c.b,
+        target: c.target.clone(),
+        prior: c.prior.clone(),
+    }
+}
+
+#[test]
+fn objective_gradients_match_finite_differences_in_f64() {
+    let c = case(3);
+    // L1 is not differentiable at 0; the random target keeps every residual far from it.
+    for wts in [
+        ObjectiveWeights { dssim: 0.0, depth: 0.0 },
+        ObjectiveWeights { dssim: 0.2, depth: 0.3 },
+        ObjectiveWeights { dssim: 1.0, depth: 0.0 },
+    ] {
+        let r = Rendered {
+            width: c.w,
+            height: c.h,
+            rgb: &c.rgb,
+            alpha: &c.alpha,
+            depth_expected: &c.depth,
+        };
+        let m = MediumView {
+            beta_d: &c.bd,
+            beta_b: &c.bb,
+            b_inf: c.b,
+        };
+        let fl = frame_loss(&r, &m, &c.target, &c.prior, &wts);
+        check("rgb", &c, &wts, |c| &mut c.rgb, &fl.d_rgb);
+        check("alpha", &c, &wts, |c| &mut c.alpha, &fl.d_alpha);
+        check("depth", &c, &wts, |c| &mut c.depth, &fl.d_depth_expected);
+        check("beta_D", &c, &wts, |c| &mut c.bd, &fl.d_beta_d);
+        check("beta_B", &c, &wts, |c| &mut c.bb, &fl.d_beta_b);
+        // B_inf: three scalars.
+        for ch in 0..3 {
+            let eps = 1e-6;
+            let (mut a, mut b) = (clone_case(&c), clone_case(&c));
+            a.b[ch] += eps;
+            b.b[ch] -= eps;
+            let fd = (loss_of(&a, &wts) - loss_of(&b, &wts)) / (2.0 * eps);
+            assert!(
+                (fd - fl.d_b_inf[ch]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "B_inf[{ch}]: {fd} vs {}",
+                fl.d_b_inf[ch]
+            );
+        }
+    }
+}
+
+#[test]
+fn ssim_matches_the_metrics_crate_and_blur_is_self_adjoint() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (w, h) = (23, 17);
+    let a = rnd(&mut rng, 3 * w * h, 0.0, 1.0);
+    let b: Vec<f64> = a.iter().map(|v| (v + rng.gen_range(-0.2..0.2)).clamp(0.0, 1.0)).collect();
+    let (s, _) = ssim_with_grad(&a, &b, w, h);
+    let reference = nemosplat_eval::image::ssim_3dgs(&a, &b, w, h).expect("ssim");
+    assert!((s - reference).abs() < 1e-12, "{s} vs {reference}");
+    // <G x, y> == <x, G y>: what the SSIM backward relies on.
+    let x = rnd(&mut rng, w * h, -1.0, 1.0);
+    let y = rnd(&mut rng, w * h, -1.0, 1.0);
+    let gx = blur(&x, w, h);
+    let gy = blur(&y, w, h);
+    let l: f64 = gx.iter().zip(&y).map(|(a, b)| a * b).sum();
+    let r: f64 = x.iter().zip(&gy).map(|(a, b)| a * b).sum();
+    assert!((l - r).abs() < 1e-12, "{l} vs {r}");
+}
+
+#[test]
+fn medium_field_gradients_match_finite_differences() {
+    let (w, h) = (11, 7);
+    let maps = vec![
+        (vec![0.3f32; 3 * w * h], vec![0.2f32; 3 * w * h], [0.1, 0.3, 0.4]),
+        (vec![0.5f32; 3 * w * h], vec![0.1f32; 3 * w * h], [0.2, 0.3, 0.5]),
+    ];
+    let mut f = MediumField::from_maps(&maps, (3, 4));
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for v in f.res_d.iter_mut().chain(f.res_b.iter_mut()) {
+        *v = rng.gen_range(-0.3..0.3);
+    }
+    // A linear probe L = <c_d, beta_D> + <c_b, beta_B> + TV + Jerlov of frame 1.
+    let cd: Vec<f32> = (0..3 * w * h).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let cb: Vec<f32> = (0..3 * w * h).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    f.log_beta_d[3..6].copy_from_slice(&[0.1f32.ln(), 0.3f32.ln(), 0.2f32.ln()]);
+    let probe = |f: &MediumField| -> f64 {
+        let (bd, bb) = f.maps(1, w, h);
+        let mut g = f.zero_grad();
+        let reg = f.regularise(1, 0.5, 2.0, &mut g);
+        bd.iter().zip(&cd).map(|(a, b)| f64::from(a * b)).sum::<f64>()
+            + bb.iter().zip(&cb).map(|(a, b)| f64::from(a * b)).sum::<f64>()
+            + reg
+    };
+    let (bd, bb) = f.maps(1, w, h);
+    let mut g = f.zero_grad();
+    f.backward(1, w, h, (&bd, &bb), (&cd, &cb), [0.0; 3], &mut g);
+    f.regularise(1, 0.5, 2.0, &mut g);
+    let eps = 1e-2f32;
+    type Pick = fn(&mut MediumField) -> &mut Vec<f32>;
+    let arrays: [(&str, Pick, &[f32]); 4] = [
+        ("log_beta_d", |f| &mut f.log_beta_d, &g.log_beta_d),
+        ("log_beta_b", |f| &mut f.log_beta_b, &g.log_beta_b),
+        ("res_d", |f| &mut f.res_d, &g.res_d),
+        ("res_b", |f| &mut f.res_b, &g.res_b),
+    ];
+    for (name, pick, an) in arrays {
+        for k in 0..an.len() {
+            let (mut a, mut b) = (f.clone(), f.clone());
+            pick(&mut a)[k] += eps;
+            pick(&mut b)[k] -= eps;
+            let fd = (probe(&a) - probe(&b)) / (2.0 * f64::from(eps));
+            let tol = 2e-2 * (1.0 + fd.abs());
+            assert!(
+                (fd - f64::from(an[k])).abs() < tol,
+                "{name}[{k}]: finite difference {fd} vs {}",
+                an[k]
+            );
+        }
+    }
+}
+
+fn gaussians(seed: u64, n: usize) -> Gaussians<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut g = Gaussians::empty(1);
+    for _ in 0..n {
+        g.means.extend([
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-0.7..0.7),
+            rng.gen_range(3.0..5.0),
+        ]);
+        g.quats_wxyz.extend(rnd(&mut rng, 4, -1.0, 1.0));
+        g.log_scales.extend(rnd(&mut rng, 3, -2.5, -1.2));
+        g.opacity_logits.push(rng.gen_range(-1.0..2.0));
+        g.sh.extend(rnd(&mut rng, 12, -0.5, 0.5));
+    }
+    g
+}
+
+/// A loss that reads colour, alpha and expected depth: `<c_rgb, rgb> + <c_a, alpha> + <c_d, D>`.
+fn probe_loss(g: &Gaussians<f64>, cam: &Camera<f64>, c: &[Vec<f64>; 3]) -> f64 {
+    let r = render(g, cam, &RenderSettings::default()).expect("render");
+    let d = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    d(&r.rgb, &c[0]) + d(&r.alpha, &c[1]) + d(&r.depth, &c[2])
+}
+
+#[test]
+fn focal_gradient_matches_finite_differences_in_f64() {
+    let g = gaussians(11, 40);
+    let (w, h) = (40, 30);
+    let mut cam = Camera::<f64>::looking_forward(w, h, 35.0);
+    cam.fy = 33.0;
+    cam.cx = 19.3;
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let c = [
+        rnd(&mut rng, 3 * w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -0.2, 0.2),
+    ];
+    let settings = RenderSettings::default();
+    let r = render(&g, &cam, &settings).expect("render");
+    let cot = Cotangents {
+        rgb: Some(&c[0]),
+        alpha: Some(&c[1]),
+        depth: Some(&c[2]),
+        depth_expected: None,
+    };
+    let gr = render_backward(&g, &cam, &settings, &r, &cot).expect("backward");
+    // focal_grad is written for f32 renders: run the same scene in f32 for it.
+    let g32 = Gaussians::<f32> {
+        means: g.means.iter().map(|&v| v as f32).collect(),
+        quats_wxyz: g.quats_wxyz.iter().map(|&v| v as f32).collect(),
+        log_scales: g.log_scales.iter().map(|&v| v as f32).collect(),
+        opacity_logits: g.opacity_logits.iter().map(|&v| v as f32).collect(),
+        sh: g.sh.iter().map(|&v| v as f32).collect(),
+        sh_degree: 1,
+    };
+    let cam32 = cam.cast::<f32>();
+    let c32: Vec<Vec<f32>> = c.iter().map(|v| v.iter().map(|&x| x as f32).collect()).collect();
+    let r32 = render(&g32, &cam32, &RenderSettings::default()).expect("render");
+    let cot32 = Cotangents {
+        rgb: Some(&c32[0]),
+        alpha: Some(&c32[1]),
+        depth: Some(&c32[2]),
+        depth_expected: None,
+    };
+    let gr32 = render_backward(&g32, &cam32, &RenderSettings::default(), &r32, &cot32)
+        .expect("backward");
+    let (gx, gy) = focal_grad(&r32, &gr32.screen, &cam32, 0.3);
+    let _ = gr;
+    let eps = 1e-4;
+    for (axis, an) in [(0, gx), (1, gy)] {
+        let (mut a, mut b) = (cam.clone(), cam.clone());
+        if axis == 0 {
+            a.fx += eps;
+            b.fx -= eps;
+        } else {
+            a.fy += eps;
+            b.fy -= eps;
+        }
+        let fd = (probe_loss(&g, &a, &c) - probe_loss(&g, &b, &c)) / (2.0 * eps);
+        assert!(
+            (fd - an).abs() < 2e-3 * (1.0 + fd.abs()),
+            "d/df{}: finite difference {fd} vs {an}",
+            if axis == 0 { "x" } else { "y" }
+        );
+    }
+}
+
+#[test]
+fn pose_increment_follows_the_tracking_jacobian() {
+    // d loss / d xi of the rasterizer, checked through apply_left: L(Exp(eps e_k) V).
+    let g = gaussians(12, 30);
+    let (w, h) = (36, 28);
+    let mut cam = Camera::<f64>::looking_forward(w, h, 30.0);
+    cam.cam_from_world = apply_left(&cam.cam_from_world, [0.05, -0.02, 0.1, 0.02, -0.03, 0.01]);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let c = [
+        rnd(&mut rng, 3 * w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -0.2, 0.2),
+    ];
+    let settings = RenderSettings::default();
+    let r = render(&g, &cam, &settings).expect("render");
+    let cot = Cotangents {
+        rgb: Some(&c[0]),
+        alpha: Some(&c[1]),
+        depth: Some(&c[2]),
+        depth_expected: None,
+    };
+    let gr = render_backward(&g, &cam, &settings, &r, &cot).expect("backward");
+    let eps = 1e-6;
+    for k in 0..6 {
+        let mut d = [0.0; 6];
+        d[k] = eps;
+        let mut a = cam.clone();
+        a.cam_from_world = apply_left(&cam.cam_from_world, d);
+        d[k] = -eps;
+        let mut b = cam.clone();
+        b.cam_from_world = apply_left(&cam.cam_from_world, d);
+        let fd = (probe_loss(&g, &a, &c) - probe_loss(&g, &b, &c)) / (2.0 * eps);
+        assert!(
+            (fd - gr.xi_left[k]).abs() < 1e-4 * (1.0 + fd.abs()),
+            "xi[{k}]: finite difference {fd} vs {}",
+            gr.xi_left[k]
+        );
+    }
+}
+
+#[test]
+fn holdout_selection_and_bad_options() {
+    let h = Holdout::new(2).expect("K = 2");
+    let held: Vec<usize> = (0..7).filter(|&i| h.holds_out(i)).collect();
+    assert_eq!(held, vec![1, 3, 5], "K = 2 holds out the odd frames");
+    let h = Holdout::new(5).expect("K = 5");
+    let held: Vec<usize> = (0..12).filter(|&i| h.holds_out(i)).collect();
+    assert_eq!(held, vec![2, 7], "K = 5 holds out i % 5 == 2");
+    for k in [0, 1] {
+        let e = Holdout::new(k).expect_err("K < 2 is refused").to_string();
+        assert!(e.contains("--holdout-every"), "{e}");
+    }
+    let bad = [
+        RefineConfig { steps: 0, ..RefineConfig::default() },
+        RefineConfig { time_limit_s: Some(-1.0), ..RefineConfig::default() },
+        RefineConfig { time_limit_s: Some(f64::NAN), ..RefineConfig::default() },
+        RefineConfig { dssim: 1.5, ..RefineConfig::default() },
+    ];
+    for c in bad {
+        assert!(c.check().is_err(), "{c:?} must be refused");
+    }
+    RefineConfig::default().check().expect("the defaults are valid");
+}
+
+#[test]
+fn evidence_fusion_and_area_resize() {
+    // Coverage 1/2 leaves the network's probability; full coverage raises it, none lowers it.
+    for p in [0.1f32, 0.5, 0.9] {
+        assert!((fuse_evidence(p, 0.5) - p).abs() < 1e-5, "neutral evidence changes {p}");
+        assert!(fuse_evidence(p, 1.0) > p && fuse_evidence(p, 0.0) < p, "evidence has no effect on {p}");
+    }
+    // Area resize keeps the mean and averages 2x2 blocks exactly.
+    let img: Vec<f32> = (0..4 * 6).map(|v| v as f32).collect();
+    let r = resize_area(&img, 4, 6, 1, 2, 3);
+    assert_eq!(r[0], (0.0 + 1.0 + 4.0 + 5.0) / 4.0, "2x2 block mean");
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    assert!((mean(&r) - mean(&img)).abs() < 1e-5, "area resize keeps the mean");
+}
+
+// ---- End to end on a tiny synthetic scene (oracle start, then perturbed) ----
+
+use nemosplat_data::{synthesise, Layer, Overwrite, Preset, Sequence, SynthConfig};
+use nemosplat_pipeline::oracle::{reconstruct as oracle_reconstruct, OracleConfig};
+use nemosplat_pipeline::outputs::Reconstruction;
+use nemosplat_pipeline::refinement::refine;
+
+fn tiny(dir: &std::path::Path) -> (Sequence, Vec<Vec<f32>>) {
+    let cfg = SynthConfig {
+        frames: 6,
+        width: 96,
+        height: 72,
+        seed: 5,
+        heldout_every: 0,
+        ..SynthConfig::new(Preset::Boulder)
+    };
+    synthesise(&cfg, dir, Overwrite::Refuse, |_, _| {}).unwrap();
+    let seq = Sequence::open(dir).unwrap();
+    let rec = (0..seq.len())
+        .map(|i| seq.rgb(Layer::Images, i).unwrap().data)
+        .collect();
+    (seq, rec)
+}
+
+fn oracle(gt: &Sequence) -> Reconstruction {
+    oracle_reconstruct(
+        gt,
+        &OracleConfig {
+            colour_fit: None,
+            ..OracleConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+/// Rotation angle (rad) and centre distance between two rigid `cam_from_world`.
+fn pose_error(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> (f64, f64) {
+    let mut tr = 0.0;
+    for i in 0..3 {
+        for k in 0..3 {
+            tr += a[i][k] * b[i][k];
+        }
+    }
+    let angle = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let centre = |m: &[[f64; 4]; 4]| -> [f64; 3] {
+        [0, 1, 2].map(|j| -(0..3).map(|i| m[i][j] * m[i][3]).sum::<f64>())
+    };
+    let (ca, cb) = (centre(a), centre(b));
+    let d = ((ca[0] - cb[0]).powi(2) + (ca[1] - cb[1]).powi(2) + (ca[2] - cb[2]).powi(2)).sqrt();
+    (angle, d)
+}
+
+fn observed_psnr(rec: &Reconstruction, recorded: &[Vec<f32>]) -> f64 {
+    use nemosplat_scene::scene4d::Water;
+    let mut acc = (0.0, 0usize);
+    for (i, r) in recorded.iter().enumerate() {
+        let m = rec.frames[i].maps.load(rec.width, rec.height).unwrap().medium;
+        let mut scene = rec.scene.clone();
+        scene.frames[i].medium = Some(m);
+        let out = scene.render_frame(i, Water::With).unwrap();
+        nemosplat_eval::image::accumulate_se(&out.observed.unwrap(), r, None, &mut acc);
+    }
+    nemosplat_eval::image::psnr_of_se(acc)
+}
+
+#[test]
+fn refinement_returns_a_perturbed_scene_towards_the_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (gt, recorded) = tiny(&tmp.path().join("gt"));
+    let truth = oracle(&gt);
+    let mut rec = truth.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    // Poses (not the first: the gauge), veiling light, colours and positions perturbed.
+    for i in 1..rec.frames.len() {
+        let xi = [0.01, -0.008, 0.01, 0.01, -0.008, 0.006];
+        let p = apply_left(&rec.frames[i].cam_from_world, xi);
+        rec.frames[i].cam_from_world = p;
+        rec.scene.frames[i].camera.cam_from_world = p.map(|r| r.map(|v| v as f32));
+    }
+    for f in rec.frames.iter_mut() {
+        let mut m = f.maps.load(96, 72).unwrap();
+        m.medium.b_inf = m.medium.b_inf.map(|v| (v + 0.06).min(1.0));
+        f.b_inf = m.medium.b_inf;
+        f.maps = nemosplat_pipeline::outputs::MapsStore::Memory(Box::new(m));
+    }
+    let s = &mut rec.scene.static_set;
+    for v in s.harmonics.iter_mut() {
+        *v += rng.gen_range(-0.15..0.15);
+    }
+    for v in s.means.iter_mut() {
+        *v += rng.gen_range(-0.004..0.004);
+    }
+    let before = observed_psnr(&rec, &recorded);
+    let err_before: Vec<(f64, f64)> = (1..6)
+        .map(|i| pose_error(&rec.frames[i].cam_from_world, &truth.frames[i].cam_from_world))
+        .collect();
+    let cfg = RefineConfig {
+        steps: 360,
+        split: nemosplat_pipeline::refinement::SplitUpdate::Off,
+        ..RefineConfig::default()
+    };
+    let report = refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
+    let after = observed_psnr(&rec, &recorded);
+    let err_after: Vec<(f64, f64)> = (1..6)
+        .map(|i| pose_error(&rec.frames[i].cam_from_world, &truth.frames[i].cam_from_world))
+        .collect();
+    let b_err = |r: &Reconstruction| -> f64 {
+        r.frames
+            .iter()
+            .zip(&truth.frames)
+            .map(|(a, b)| (0..3).map(|c| f64::from((a.b_inf[c] - b.b_inf[c]).abs())).sum::<f64>())
+            .sum::<f64>()
+            / (3 * r.frames.len()) as f64
+    };
+    eprintln!(
+        "PSNR {before:.2} -> {after:.2} dB; pose errors {err_before:?} -> {err_after:?}; B_inf error -> {:.4}; curve {:?}",
+        b_err(&rec),
+        report.curve.iter().step_by(9).collect::<Vec<_>>()
+    );
+    // Tolerances (measured values in the closing note): the recording re-rendered gains at
+    // least 3 dB, every perturbed pose's rotation error falls below 60 % of the 0.0146 rad
+    // perturbation, and the veiling light returns to within 0.03 of the truth (perturbed 0.06).
+    assert!(after >= before + 3.0, "PSNR {before:.2} -> {after:.2} dB");
+    for (i, (b, a)) in err_before.iter().zip(&err_after).enumerate() {
+        assert!(a.0 < 0.6 * b.0, "frame {}: rotation error {:.4} -> {:.4} rad", i + 1, b.0, a.0);
+    }
+    assert!(b_err(&rec) < 0.03, "B_inf error {:.4}", b_err(&rec));
+}
+
+#[test]
+fn held_out_pixels_change_only_their_own_pose_and_same_seed_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (gt, recorded) = tiny(&tmp.path().join("gt"));
+    let start = oracle(&gt);
+    let cfg = RefineConfig {
+        steps: 60,
+        holdout_pose_steps: 10,
+        ..RefineConfig::default()
+    };
+    let h = Holdout::new(2).unwrap();
+    let run = |recorded: &[Vec<f32>]| {
+        let mut rec = start.clone();
+        refine(&mut rec, recorded, Some(h), &cfg, |_, _, _| {}).unwrap();
+        rec
+    };
+    let a = run(&recorded);
+    let again = run(&recorded);
+    let mut changed = recorded.clone();
+    for v in changed[3].iter_mut() {
+        *v = 1.0 - *v;
+    }
+    let b = run(&changed);
+    assert_eq!(a.scene.static_set, again.scene.static_set, "same input and seed, other Gaussians");
+    assert_eq!(a.scene.static_set, b.scene.static_set, "a held-out frame's pixels moved the static set");
+    for i in [0, 2, 4] {
+        assert_eq!(a.scene.dynamic[i], b.scene.dynamic[i], "frame {i}'s dynamic set moved");
+        assert_eq!(a.frames[i].cam_from_world, b.frames[i].cam_from_world, "fitted pose {i} moved");
+        assert_eq!(a.frames[i].b_inf, b.frames[i].b_inf, "fitted medium {i} moved");
+    }
+    assert_ne!(
+        a.frames[3].cam_from_world, b.frames[3].cam_from_world,
+        "the held-out frame's own pose is fitted to its pixels"
+    );
+}
