@@ -38,9 +38,11 @@ pub struct BenchmarkArgs {
     /// Reconstructions (one sequence folder or a folder of them, matched by name).
     #[arg(long)]
     pub pred: PathBuf,
-    /// Ground truth (from `nemosplat synth`, with `heldout/`).
+    /// Ground truth (from `nemosplat synth`, with `heldout/`). Without it, the held-out frames
+    /// of real footage (`reconstruct --holdout-every K`): PRED's `holdout/metrics.json` (or each
+    /// sub-folder's) as a table against the nearest-frame copy.
     #[arg(long)]
-    pub gt: PathBuf,
+    pub gt: Option<PathBuf>,
     /// Where benchmark.json and benchmark.md go (default: PRED).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -446,7 +448,55 @@ pub fn ablation_table(
     md
 }
 
+/// The held-out table of `reconstruct --holdout-every` folders (`holdout/metrics.json`).
+fn holdout_table(pred: &Path) -> Result<String> {
+    let mut dirs: Vec<PathBuf> = if pred.join("holdout/metrics.json").is_file() {
+        vec![pred.to_path_buf()]
+    } else {
+        std::fs::read_dir(pred)
+            .with_context(|| format!("reading {}", pred.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("holdout/metrics.json").is_file())
+            .collect()
+    };
+    dirs.sort();
+    if dirs.is_empty() {
+        bail!(
+            "{}: no holdout/metrics.json (reconstruct with --holdout-every K, or pass --gt)",
+            pred.display()
+        );
+    }
+    let mut md = String::from("| sequence | K | PSNR | copy PSNR | SSIM | copy SSIM | LPIPS | copy LPIPS |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
+    for d in dirs {
+        let p = d.join("holdout/metrics.json");
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: invalid JSON", p.display()))?;
+        let m = &v["mean"];
+        let f = |k: &str| m[k].as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            d.file_name()
+                .map_or(String::new(), |s| s.to_string_lossy().into_owned()),
+            v["k"],
+            f("psnr"),
+            f("copy_psnr"),
+            f("ssim"),
+            f("copy_ssim"),
+            f("lpips"),
+            f("copy_lpips")
+        ));
+    }
+    Ok(md)
+}
+
 pub fn run(a: &BenchmarkArgs) -> Result<()> {
+    let Some(gt) = &a.gt else {
+        let md = holdout_table(&a.pred)?;
+        println!("{md}");
+        return Ok(());
+    };
     let lpips = Lpips::load(LpipsNet::Alex, &default_weights_dir())
         .context("loading LPIPS (run scripts/fetch_lpips.sh)")?;
     // Parse every flag before the (slow) scoring.
@@ -458,7 +508,7 @@ pub fn run(a: &BenchmarkArgs) -> Result<()> {
             _ => bail!("--ablation {s:?}: expected LABEL=DIR"),
         })
         .collect::<Result<_>>()?;
-    let (rows, missing) = bench_dir(&a.pred, &a.gt, &lpips)?;
+    let (rows, missing) = bench_dir(&a.pred, gt, &lpips)?;
     let out = a.out.clone().unwrap_or_else(|| a.pred.clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(
@@ -477,7 +527,7 @@ pub fn run(a: &BenchmarkArgs) -> Result<()> {
     if !abl.is_empty() {
         let mut ab = Vec::new();
         for (label, dir) in abl {
-            let (r, _) = bench_dir(&dir, &a.gt, &lpips)
+            let (r, _) = bench_dir(&dir, gt, &lpips)
                 .with_context(|| format!("ablation {label} ({})", dir.display()))?;
             ab.push((label, r));
         }

@@ -26,6 +26,9 @@ pub struct DemoArgs {
     /// Optional text prompt for the dynamic mask.
     #[arg(long)]
     pub prompt: Option<String>,
+    /// Also run the test-time refinement (`reconstruct --refine`, about 2 more minutes).
+    #[arg(long)]
+    pub refine: bool,
 }
 
 fn step(what: &str, args: &[String]) -> Result<()> {
@@ -82,6 +85,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     ];
     if let Some(p) = &a.prompt {
         r.extend(["--prompt".into(), p.clone()]);
+    }
+    if a.refine {
+        r.push("--refine".into());
     }
     step("reconstruct with the shipped model", &r)?;
     step(

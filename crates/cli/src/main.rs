@@ -1,6 +1,6 @@
-//! `nemosplat`: the command-line tool, thin over the libraries.
-//! Subcommands: `render` (rasterize a scene file), `synth` (synthetic sequences), `eval` (scores and reports), `quality`
-//! (UCIQE / UIQM of images) and `bench` (benchmarks).
+//! `nemosplat`: the command-line tool, thin over the libraries: it parses and prints. One module
+//! per subcommand (`demo`, `render`, `quality`, `reconstruct`, `refine`, `convert`, `eval`,
+//! `synth`, `benchmark`, `train`, `calibrate`, `bench`); `clap` lists them with `--help`.
 
 mod alloc;
 mod bench;
@@ -13,6 +13,7 @@ mod eval_cmd;
 mod progress;
 mod quality_cmd;
 mod reconstruct_cmd;
+mod refine_cmd;
 mod render_cmd;
 mod synth_cmd;
 mod train_cmd;
@@ -42,6 +43,8 @@ enum Command {
     Quality(quality_cmd::QualityArgs),
     /// Reconstruct the 4D scene of a video or image folder (oracle mode: from ground truth).
     Reconstruct(Box<reconstruct_cmd::ReconstructArgs>),
+    /// Test-time refinement of a reconstruction against its footage (scene, medium, cameras).
+    Refine(Box<refine_cmd::RefineArgs>),
     /// Convert a PyTorch checkpoint (StreamVGGT .pth) to safetensors, without Python.
     Convert(convert_cmd::ConvertArgs),
     /// Score predictions against ground truth (ATE, PSNR, SSIM, LPIPS; metrics.json, table.md).
@@ -97,5 +100,6 @@ fn run() -> Result<()> {
         Command::Benchmark(b) => benchmark_cmd::run(b),
         Command::Demo(d) => demo_cmd::run(d),
         Command::Calibrate(c) => calibrate_cmd::run(c),
+        Command::Refine(r) => refine_cmd::run(r),
     }
 }

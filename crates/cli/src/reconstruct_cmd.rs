@@ -105,30 +105,8 @@ pub struct ReconstructArgs {
     /// recorded frames through the rasterizer and the formation model (network mode).
     #[arg(long)]
     pub refine: bool,
-    /// The refinement's settings as TOML (the fields of `RefineConfig`; missing ones keep
-    /// their defaults); the flags below override it.
-    #[arg(long)]
-    pub refine_config: Option<PathBuf>,
-    /// Refinement steps (one frame each) [default: 1500].
-    #[arg(long)]
-    pub refine_steps: Option<usize>,
-    /// Stop the refinement after this many seconds.
-    #[arg(long)]
-    pub refine_time: Option<f64>,
-    /// Seed of the refinement's frame order and densification.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Ablations of the refinement: camera refinement, the medium, the split update.
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_camera: ToggleArg,
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_medium: ToggleArg,
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_split: ToggleArg,
-    /// Hold out frames i with i % K == K / 2 (K >= 2): never fitted, only their pose; rendered
-    /// and scored against their recording in `holdout/`.
-    #[arg(long)]
-    pub holdout_every: Option<usize>,
+    #[command(flatten)]
+    pub refinement: RefineFlags,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -336,12 +314,12 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         },
         mask_refine_radius: a.mask_refine_radius,
         mask_refine_eps: a.mask_refine_eps,
-        holdout_every: a.holdout_every,
+        holdout_every: a.refinement.holdout_every,
         ..NetworkConfig::default()
     };
     ncfg.check()
         .context("--mask-refine-radius / --mask-refine-eps / --holdout-every")?;
-    let rcfg = refine_config(a)?;
+    let rcfg = refine_config(&a.refinement)?;
     rcfg.check()?;
     nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
         Some(_) => "--tau".to_string(),
@@ -386,6 +364,36 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     Ok(())
 }
 
+/// The refinement's options, shared by `reconstruct --refine` and `refine`.
+#[derive(Debug, Clone, Args)]
+pub struct RefineFlags {
+    /// Hold out frames i with i % K == K / 2 (K >= 2): never fitted, only their pose; rendered
+    /// and scored against their recording in `holdout/`.
+    #[arg(long)]
+    pub holdout_every: Option<usize>,
+    /// The refinement's settings as TOML (the fields of `RefineConfig`; missing ones keep
+    /// their defaults); the flags below override it.
+    #[arg(long)]
+    pub refine_config: Option<PathBuf>,
+    /// Refinement steps (one frame each) [default: 500, what meets 180 s for 48 frames at
+    /// 320x240 on 2 cores].
+    #[arg(long)]
+    pub refine_steps: Option<usize>,
+    /// Stop the refinement after this many seconds.
+    #[arg(long)]
+    pub refine_time: Option<f64>,
+    /// Seed of the refinement's frame order and densification.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ablations of the refinement: camera refinement, the medium, the split update.
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_camera: ToggleArg,
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_medium: ToggleArg,
+    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
+    pub refine_split: ToggleArg,
+}
+
 /// An ablation switch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ToggleArg {
@@ -394,7 +402,7 @@ pub enum ToggleArg {
 }
 
 /// The refinement's configuration: the TOML file if given, then the flags.
-fn refine_config(a: &ReconstructArgs) -> Result<RefineConfig> {
+pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
     let mut c = match &a.refine_config {
         Some(p) => {
             let text =
@@ -432,23 +440,43 @@ fn refine_and_hold_out(
     rcfg: &RefineConfig,
     rec: &mut outputs::Reconstruction,
 ) -> Result<()> {
-    let holdout = a.holdout_every.map(Holdout::new).transpose()?;
+    let holdout = a.refinement.holdout_every.map(Holdout::new).transpose()?;
     if !a.refine && holdout.is_none() {
         return Ok(());
     }
-    let mut recorded = Vec::new();
     let select = nemosplat_data::FrameSelect {
         stride: ncfg.stride,
         max_frames: ncfg.max_frames,
     };
+    let recorded = read_recorded(input, select)?;
+    refine_and_score(a.refine, holdout, rcfg, &recorded, rec)
+}
+
+/// The recorded frames of `input`, `[H, W, 3]` each.
+pub fn read_recorded(
+    input: &nemosplat_data::Input,
+    select: nemosplat_data::FrameSelect,
+) -> Result<Vec<Vec<f32>>> {
+    let mut recorded = Vec::new();
     input.for_each_frame(select, |f| -> nemosplat_data::Result<()> {
         recorded.push(f.rgb.data);
         Ok(())
     })?;
-    if a.refine {
+    Ok(recorded)
+}
+
+/// Refines `rec` (when `refine`) and fits and scores the held-out frames (when `holdout`).
+pub fn refine_and_score(
+    refine: bool,
+    holdout: Option<Holdout>,
+    rcfg: &RefineConfig,
+    recorded: &[Vec<f32>],
+    rec: &mut outputs::Reconstruction,
+) -> Result<()> {
+    if refine {
         let bar = crate::progress::refine_bar(rcfg.steps);
         let t0 = std::time::Instant::now();
-        let report = refinement::refine(rec, &recorded, holdout, rcfg, |s, _, loss| {
+        let report = refinement::refine(rec, recorded, holdout, rcfg, |s, _, loss| {
             bar.set_position(s as u64);
             bar.set_message(format!("loss {loss:.4}"));
         })?;
@@ -459,7 +487,7 @@ fn refine_and_hold_out(
         rec.refinement = Some(report);
     } else if let Some(h) = holdout {
         let t0 = std::time::Instant::now();
-        refinement::fit_holdout_only(rec, &recorded, h, rcfg)?;
+        refinement::fit_holdout_only(rec, recorded, h, rcfg)?;
         rec.timings
             .push(("held-out poses".into(), t0.elapsed().as_secs_f64()));
     }
@@ -473,7 +501,7 @@ fn refine_and_hold_out(
         }
         rec.holdout = Some(nemosplat_pipeline::holdout::score(
             rec,
-            &recorded,
+            recorded,
             h,
             lp.as_ref(),
         )?);
@@ -530,7 +558,7 @@ pub fn default_model_path() -> PathBuf {
 }
 
 /// Writes the reconstruction with a progress bar.
-fn write_with_progress(
+pub fn write_with_progress(
     rec: &outputs::Reconstruction,
     out: &std::path::Path,
     overwrite: Overwrite,

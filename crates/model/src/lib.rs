@@ -1,4 +1,4 @@
-//! `nemosplat-model`: the NemoSplat network in candle. Today: the Geometry Estimator (paper,
+//! `nemosplat-model`: the NemoSplat network in candle: the Geometry Estimator (paper,
 //! Geometry Estimator), a StreamVGGT-compatible streaming transformer — DINOv2 tokenizer with
 //! registers, alternating frame / causal global attention with qk-norm and 2D RoPE, the
 //! iterative camera head and the DPT depth head — exact to the reference on the
@@ -8,8 +8,13 @@
 //! Every op on the forward path has a backward in candle (composed LayerNorm, softmax and RoPE;
 //! resizes as interpolation matrices), so the network can be trained.
 //!
-//! What it does not do (yet): the disentangler, the Gaussian and media heads, text encoders
-//! (issue 5); the point and track heads of StreamVGGT (not needed; their keys are skipped).
+//! Beside it: the Gaussian head (AnySplat-exact, [`gaussian_head`]), the Promptable Dynamic
+//! Disentangler with the logit fusion ([`disentangler`]), the media head ([`media_head`]), the
+//! text encoders (MiniLM and CLIP, [`text`]), the whole network ([`nemosplat`]), checkpoints by
+//! key path ([`checkpoint`]) and LoRA ([`lora`]).
+//!
+//! What it does not do: the point and track heads of StreamVGGT (not needed; their keys are
+//! skipped), training (`nemosplat-train`), turning predictions into a scene (`nemosplat-scene`).
 
 pub mod aggregator;
 pub mod block;

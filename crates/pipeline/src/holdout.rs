@@ -12,19 +12,7 @@ use nemosplat_eval::lpips::Lpips;
 use nemosplat_scene::scene4d::{Content, Water};
 use serde::Serialize;
 
-/// Scores of one held-out frame.
-#[derive(Clone, Debug, Serialize)]
-pub struct HoldoutFrame {
-    pub index: usize,
-    pub psnr: f64,
-    pub ssim: f64,
-    pub lpips: Option<f64>,
-    pub copy_psnr: f64,
-    pub copy_ssim: f64,
-    pub copy_lpips: Option<f64>,
-}
-
-/// Means over the held-out frames.
+/// The render's scores and the nearest-frame copy's, of one frame or their mean.
 #[derive(Clone, Debug, Serialize)]
 pub struct HoldoutMean {
     pub psnr: f64,
@@ -33,6 +21,14 @@ pub struct HoldoutMean {
     pub copy_psnr: f64,
     pub copy_ssim: f64,
     pub copy_lpips: Option<f64>,
+}
+
+/// Scores of one held-out frame.
+#[derive(Clone, Debug, Serialize)]
+pub struct HoldoutFrame {
+    pub index: usize,
+    #[serde(flatten)]
+    pub scores: HoldoutMean,
 }
 
 /// `holdout/metrics.json`, with the renders `[H, W, 3]` to write beside it.
@@ -120,20 +116,22 @@ pub fn score(
         let (cp, cs, cl) = scores(&recorded[near], &recorded[i], w, h, lpips)?;
         frames.push(HoldoutFrame {
             index: i,
-            psnr: ps,
-            ssim: ss,
-            lpips: lp,
-            copy_psnr: cp,
-            copy_ssim: cs,
-            copy_lpips: cl,
+            scores: HoldoutMean {
+                psnr: ps,
+                ssim: ss,
+                lpips: lp,
+                copy_psnr: cp,
+                copy_ssim: cs,
+                copy_lpips: cl,
+            },
         });
         renders.push((i, img));
     }
-    let m = |f: &dyn Fn(&HoldoutFrame) -> f64| mean(frames.iter().map(f));
-    let mo = |f: &dyn Fn(&HoldoutFrame) -> Option<f64>| -> Option<f64> {
+    let m = |f: &dyn Fn(&HoldoutMean) -> f64| mean(frames.iter().map(|x| f(&x.scores)));
+    let mo = |f: &dyn Fn(&HoldoutMean) -> Option<f64>| -> Option<f64> {
         frames
             .iter()
-            .map(f)
+            .map(|x| f(&x.scores))
             .collect::<Option<Vec<f64>>>()
             .map(|v| mean(v.into_iter()))
     };

@@ -8,6 +8,7 @@
 
 pub mod assemble;
 pub mod holdout;
+pub mod load;
 pub mod network;
 pub mod oracle;
 pub mod outputs;

@@ -522,5 +522,6 @@ pub fn reconstruct(
         spill: Some(spill),
         refinement: None,
         holdout: None,
+        feed_forward_thumbs: Vec::new(),
     })
 }

@@ -572,6 +572,7 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
         spill: None,
         refinement: None,
         holdout: None,
+        feed_forward_thumbs: Vec::new(),
     })
 }
 

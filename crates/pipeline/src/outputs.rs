@@ -177,6 +177,29 @@ pub struct Reconstruction {
     pub refinement: Option<crate::refinement::RefineReport>,
     /// Held-out frames' renders and scores, when frames were held out.
     pub holdout: Option<crate::holdout::HoldoutScores>,
+    /// The feed-forward `I_obs` and `J_GS` of the contact sheet's frames, kept before the
+    /// refinement replaced the scene (the sheet shows both).
+    pub feed_forward_thumbs: Vec<(usize, [Vec<f32>; 2])>,
+}
+
+/// The frames the contact sheet shows: first, middle, last.
+pub fn contact_frames(n: usize) -> Vec<usize> {
+    let mut v = vec![0, n / 2, n.saturating_sub(1)];
+    v.dedup();
+    v
+}
+
+/// The contact sheet's frames at most this wide.
+const SHEET_FRAME_WIDTH: usize = 480;
+
+/// The size a `w x h` frame has in the contact sheet.
+fn thumb_size(w: usize, h: usize) -> (usize, usize) {
+    if w <= SHEET_FRAME_WIDTH {
+        (w, h)
+    } else {
+        let th = ((h * SHEET_FRAME_WIDTH) as f64 / w as f64).round() as usize;
+        (SHEET_FRAME_WIDTH, th.max(1))
+    }
 }
 
 /// `summary.json`.
@@ -308,6 +331,9 @@ fn write_frame(
         "beta_d_mean": mean3(&m.medium.beta_d), "beta_b_mean": mean3(&m.medium.beta_b),
     });
     let n = rec.frames.len();
+    let (tw, th) = thumb_size(w, h);
+    let small = |v: &[f32]| crate::refinement::resize_area(v, w, h, 3, tw, th);
+    let ff = rec.feed_forward_thumbs.iter().find(|t| t.0 == i);
     let thumbs = (i == 0 || i == n / 2 || i + 1 == n).then(|| {
         let dmax = m
             .depth
@@ -317,14 +343,20 @@ fn write_frame(
             .map(|(&d, _)| d)
             .fold(0.0f32, f32::max);
         let water: Vec<f32> = m.water.iter().map(|&x| if x { 1.0 } else { 0.0 }).collect();
-        vec![
-            observed,
-            r.clean.clone(),
-            st.clean,
-            gray(&m.depth, 0.0, dmax),
-            gray(&m.dynamic_prob, 0.0, 1.0),
-            gray(&water, 0.0, 1.0),
-        ]
+        let mut row = Vec::new();
+        if let Some((_, [obs, clean])) = ff {
+            row.push(small(obs));
+            row.push(small(clean));
+        }
+        row.extend([
+            small(&observed),
+            small(&r.clean),
+            small(&st.clean),
+            small(&gray(&m.depth, 0.0, dmax)),
+            small(&gray(&m.dynamic_prob, 0.0, 1.0)),
+            small(&gray(&water, 0.0, 1.0)),
+        ]);
+        row
     });
     writer.push_frame(
         FrameMeta {
@@ -469,6 +501,31 @@ fn output_list(dir: &Path, rec: &Reconstruction) -> Vec<String> {
     out
 }
 
+/// `report/refinement_loss.png`: the refinement's loss, L1 and 1 - SSIM against the step.
+fn write_refinement_curve(dir: &Path, rec: &Reconstruction) -> Result<()> {
+    let Some(r) = &rec.refinement else {
+        return Ok(());
+    };
+    let pick = |f: fn(&(usize, f64, f64, f64)) -> f64| -> Vec<(f64, f64)> {
+        r.curve.iter().map(|c| (c.0 as f64, f(c))).collect()
+    };
+    let series: Vec<nemosplat_eval::plot::Series> = vec![
+        ("total".into(), pick(|c| c.1), [200, 40, 40]),
+        ("L1".into(), pick(|c| c.2), [40, 90, 200]),
+        ("1 - SSIM".into(), pick(|c| 1.0 - c.3), [40, 150, 60]),
+    ];
+    let cv = nemosplat_eval::plot::plot_curves(&series, "REFINEMENT LOSS", "STEP", 50.0, 900, 520);
+    Ok(write_rgb_png(
+        &dir.join("report").join("refinement_loss.png"),
+        &cv.rgb
+            .iter()
+            .map(|&v| f32::from(v) / 255.0)
+            .collect::<Vec<_>>(),
+        cv.width,
+        cv.height,
+    )?)
+}
+
 /// `holdout/NNNNNN.png` (named by frame index) and `holdout/metrics.json`.
 fn write_holdout(dir: &Path, rec: &Reconstruction) -> Result<()> {
     let Some(h) = &rec.holdout else {
@@ -498,9 +555,46 @@ fn write_report(dir: &Path, rec: &Reconstruction, summary: &Summary) -> Result<(
         summary.dynamic_gaussians_mean,
         summary.novel_views
     );
-    md.push_str("![first, middle and last frame](report/contact.png)\n\nColumns: re-rendered I_obs, rendered J_GS, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n");
+    let columns = if rec.feed_forward_thumbs.is_empty() {
+        ""
+    } else {
+        "feed-forward I_obs, feed-forward J_GS, then refined: "
+    };
+    md.push_str(&format!("![first, middle and last frame](report/contact.png)\n\nColumns: {columns}re-rendered I_obs, rendered J_GS, static scene, depth, dynamic probability, water mask.\n\n| phase | seconds |\n|---|---:|\n"));
     for (p, s) in &summary.timings_s {
         md.push_str(&format!("| {p} | {s:.2} |\n"));
+    }
+    if let Some(r) = &rec.refinement {
+        md.push_str(&format!(
+            "\n## Refinement\n\n{} steps at {}x{}; static Gaussians {} -> {} ({} moved from the dynamic sets); focal length {:.1} -> {:.1} px.\n\n![loss](report/refinement_loss.png)\n\n| refinement phase | seconds |\n|---|---:|\n",
+            r.steps_done, r.working_size.0, r.working_size.1, r.static_before, r.static_after,
+            r.moved_to_static, r.focal_before, r.focal_after
+        ));
+        for (p, s) in &r.timings_s {
+            md.push_str(&format!("| {p} | {s:.2} |\n"));
+        }
+    }
+    if let Some(h) = &rec.holdout {
+        md.push_str(&format!(
+            "\n## Held-out frames (every {}th, `holdout/`)\n\n| frame | PSNR | SSIM | LPIPS | copy PSNR | copy SSIM | copy LPIPS |\n|---:|---:|---:|---:|---:|---:|---:|\n",
+            h.k
+        ));
+        let o = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let row = |label: String, m: &crate::holdout::HoldoutMean| {
+            format!(
+                "| {label} | {:.2} | {:.3} | {} | {:.2} | {:.3} | {} |\n",
+                m.psnr,
+                m.ssim,
+                o(m.lpips),
+                m.copy_psnr,
+                m.copy_ssim,
+                o(m.copy_lpips)
+            )
+        };
+        for f in &h.frames {
+            md.push_str(&row(f.index.to_string(), &f.scores));
+        }
+        md.push_str(&row("mean".into(), &h.mean));
     }
     md.push_str(&format!("\nProvenance: `{}`\n", rec.provenance));
     Ok(nemosplat_data::io::write_atomic(
@@ -557,11 +651,13 @@ pub fn write(
     }
     write_scene_plys(&dir.join("scene"), &rec.scene)?;
     write_holdout(&dir, rec)?;
+    write_refinement_curve(&dir, rec)?;
     write_json(
         &dir.join("media.json"),
         &serde_json::json!({ "frames": media, "units": format!("1/{}", rec.depth_units) }),
     )?;
-    let (sheet, sw, sh) = contact_sheet(&thumbs, w, h);
+    let (tw, th) = thumb_size(w, h);
+    let (sheet, sw, sh) = contact_sheet(&thumbs, tw, th);
     if sw > 0 {
         write_rgb_png(&dir.join("report").join("contact.png"), &sheet, sw, sh)?;
     }

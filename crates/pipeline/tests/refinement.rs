@@ -76,7 +76,13 @@ fn loss_of(c: &Case, wts: &ObjectiveWeights) -> f64 {
 
 /// Central differences of `loss_of` along each entry of one input, against the analytic
 /// gradient, relative to the gradient's scale.
-fn check(name: &str, c: &Case, wts: &ObjectiveWeights, pick: fn(&mut Case) -> &mut Vec<f64>, analytic: &[f64]) {
+fn check(
+    name: &str,
+    c: &Case,
+    wts: &ObjectiveWeights,
+    pick: fn(&mut Case) -> &mut Vec<f64>,
+    analytic: &[f64],
+) {
     let eps = 1e-6;
     let mut worst = 0.0f64;
     let scale = analytic.iter().fold(1e-12f64, |a, &b| a.max(b.abs()));
@@ -112,9 +118,18 @@ fn objective_gradients_match_finite_differences_in_f64() {
     let c = case(3);
     // L1 is not differentiable at 0; the random target keeps every residual far from it.
     for wts in [
-        ObjectiveWeights { dssim: 0.0, depth: 0.0 },
-        ObjectiveWeights { dssim: 0.2, depth: 0.3 },
-        ObjectiveWeights { dssim: 1.0, depth: 0.0 },
+        ObjectiveWeights {
+            dssim: 0.0,
+            depth: 0.0,
+        },
+        ObjectiveWeights {
+            dssim: 0.2,
+            depth: 0.3,
+        },
+        ObjectiveWeights {
+            dssim: 1.0,
+            depth: 0.0,
+        },
     ] {
         let r = Rendered {
             width: c.w,
@@ -155,7 +170,10 @@ fn ssim_matches_the_metrics_crate_and_blur_is_self_adjoint() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let (w, h) = (23, 17);
     let a = rnd(&mut rng, 3 * w * h, 0.0, 1.0);
-    let b: Vec<f64> = a.iter().map(|v| (v + rng.gen_range(-0.2..0.2)).clamp(0.0, 1.0)).collect();
+    let b: Vec<f64> = a
+        .iter()
+        .map(|v| (v + rng.gen_range(-0.2..0.2)).clamp(0.0, 1.0))
+        .collect();
     let (s, _) = ssim_with_grad(&a, &b, w, h);
     let reference = nemosplat_eval::image::ssim_3dgs(&a, &b, w, h).expect("ssim");
     assert!((s - reference).abs() < 1e-12, "{s} vs {reference}");
@@ -173,8 +191,16 @@ fn ssim_matches_the_metrics_crate_and_blur_is_self_adjoint() {
 fn medium_field_gradients_match_finite_differences() {
     let (w, h) = (11, 7);
     let maps = vec![
-        (vec![0.3f32; 3 * w * h], vec![0.2f32; 3 * w * h], [0.1, 0.3, 0.4]),
-        (vec![0.5f32; 3 * w * h], vec![0.1f32; 3 * w * h], [0.2, 0.3, 0.5]),
+        (
+            vec![0.3f32; 3 * w * h],
+            vec![0.2f32; 3 * w * h],
+            [0.1, 0.3, 0.4],
+        ),
+        (
+            vec![0.5f32; 3 * w * h],
+            vec![0.1f32; 3 * w * h],
+            [0.2, 0.3, 0.5],
+        ),
     ];
     let mut f = MediumField::from_maps(&maps, (3, 4));
     let mut rng = ChaCha8Rng::seed_from_u64(9);
@@ -189,8 +215,14 @@ fn medium_field_gradients_match_finite_differences() {
         let (bd, bb) = f.maps(1, w, h);
         let mut g = f.zero_grad();
         let reg = f.regularise(1, 0.5, 2.0, &mut g);
-        bd.iter().zip(&cd).map(|(a, b)| f64::from(a * b)).sum::<f64>()
-            + bb.iter().zip(&cb).map(|(a, b)| f64::from(a * b)).sum::<f64>()
+        bd.iter()
+            .zip(&cd)
+            .map(|(a, b)| f64::from(a * b))
+            .sum::<f64>()
+            + bb.iter()
+                .zip(&cb)
+                .map(|(a, b)| f64::from(a * b))
+                .sum::<f64>()
             + reg
     };
     let (bd, bb) = f.maps(1, w, h);
@@ -238,6 +270,34 @@ fn gaussians(seed: u64, n: usize) -> Gaussians<f64> {
     g
 }
 
+/// Random cotangents of a `w x h` render (colour, alpha, accumulated depth).
+fn probe(seed: u64, w: usize, h: usize) -> [Vec<f64>; 3] {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    [
+        rnd(&mut rng, 3 * w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -1.0, 1.0),
+        rnd(&mut rng, w * h, -0.2, 0.2),
+    ]
+}
+
+/// Forward and backward of `g` seen by `cam` against the probe cotangents `c`.
+fn forward_backward<T: nemosplat_splat::Real>(
+    g: &Gaussians<T>,
+    cam: &Camera<T>,
+    c: &[Vec<T>],
+) -> (nemosplat_splat::Render<T>, nemosplat_splat::Gradients<T>) {
+    let settings = RenderSettings::default();
+    let r = render(g, cam, &settings).expect("render");
+    let cot = Cotangents {
+        rgb: Some(&c[0]),
+        alpha: Some(&c[1]),
+        depth: Some(&c[2]),
+        depth_expected: None,
+    };
+    let gr = render_backward(g, cam, &settings, &r, &cot).expect("backward");
+    (r, gr)
+}
+
 /// A loss that reads colour, alpha and expected depth: `<c_rgb, rgb> + <c_a, alpha> + <c_d, D>`.
 fn probe_loss(g: &Gaussians<f64>, cam: &Camera<f64>, c: &[Vec<f64>; 3]) -> f64 {
     let r = render(g, cam, &RenderSettings::default()).expect("render");
@@ -252,21 +312,7 @@ fn focal_gradient_matches_finite_differences_in_f64() {
     let mut cam = Camera::<f64>::looking_forward(w, h, 35.0);
     cam.fy = 33.0;
     cam.cx = 19.3;
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let c = [
-        rnd(&mut rng, 3 * w * h, -1.0, 1.0),
-        rnd(&mut rng, w * h, -1.0, 1.0),
-        rnd(&mut rng, w * h, -0.2, 0.2),
-    ];
-    let settings = RenderSettings::default();
-    let r = render(&g, &cam, &settings).expect("render");
-    let cot = Cotangents {
-        rgb: Some(&c[0]),
-        alpha: Some(&c[1]),
-        depth: Some(&c[2]),
-        depth_expected: None,
-    };
-    let gr = render_backward(&g, &cam, &settings, &r, &cot).expect("backward");
+    let c = probe(2, w, h);
     // focal_grad is written for f32 renders: run the same scene in f32 for it.
     let g32 = Gaussians::<f32> {
         means: g.means.iter().map(|&v| v as f32).collect(),
@@ -277,18 +323,12 @@ fn focal_gradient_matches_finite_differences_in_f64() {
         sh_degree: 1,
     };
     let cam32 = cam.cast::<f32>();
-    let c32: Vec<Vec<f32>> = c.iter().map(|v| v.iter().map(|&x| x as f32).collect()).collect();
-    let r32 = render(&g32, &cam32, &RenderSettings::default()).expect("render");
-    let cot32 = Cotangents {
-        rgb: Some(&c32[0]),
-        alpha: Some(&c32[1]),
-        depth: Some(&c32[2]),
-        depth_expected: None,
-    };
-    let gr32 = render_backward(&g32, &cam32, &RenderSettings::default(), &r32, &cot32)
-        .expect("backward");
+    let c32: Vec<Vec<f32>> = c
+        .iter()
+        .map(|v| v.iter().map(|&x| x as f32).collect())
+        .collect();
+    let (r32, gr32) = forward_backward(&g32, &cam32, &c32);
     let (gx, gy) = focal_grad(&r32, &gr32.screen, &cam32, 0.3);
-    let _ = gr;
     let eps = 1e-4;
     for (axis, an) in [(0, gx), (1, gy)] {
         let (mut a, mut b) = (cam.clone(), cam.clone());
@@ -315,21 +355,8 @@ fn pose_increment_follows_the_tracking_jacobian() {
     let (w, h) = (36, 28);
     let mut cam = Camera::<f64>::looking_forward(w, h, 30.0);
     cam.cam_from_world = apply_left(&cam.cam_from_world, [0.05, -0.02, 0.1, 0.02, -0.03, 0.01]);
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let c = [
-        rnd(&mut rng, 3 * w * h, -1.0, 1.0),
-        rnd(&mut rng, w * h, -1.0, 1.0),
-        rnd(&mut rng, w * h, -0.2, 0.2),
-    ];
-    let settings = RenderSettings::default();
-    let r = render(&g, &cam, &settings).expect("render");
-    let cot = Cotangents {
-        rgb: Some(&c[0]),
-        alpha: Some(&c[1]),
-        depth: Some(&c[2]),
-        depth_expected: None,
-    };
-    let gr = render_backward(&g, &cam, &settings, &r, &cot).expect("backward");
+    let c = probe(4, w, h);
+    let (_, gr) = forward_backward(&g, &cam, &c);
     let eps = 1e-6;
     for k in 0..6 {
         let mut d = [0.0; 6];
@@ -361,30 +388,53 @@ fn holdout_selection_and_bad_options() {
         assert!(e.contains("--holdout-every"), "{e}");
     }
     let bad = [
-        RefineConfig { steps: 0, ..RefineConfig::default() },
-        RefineConfig { time_limit_s: Some(-1.0), ..RefineConfig::default() },
-        RefineConfig { time_limit_s: Some(f64::NAN), ..RefineConfig::default() },
-        RefineConfig { dssim: 1.5, ..RefineConfig::default() },
+        RefineConfig {
+            steps: 0,
+            ..RefineConfig::default()
+        },
+        RefineConfig {
+            time_limit_s: Some(-1.0),
+            ..RefineConfig::default()
+        },
+        RefineConfig {
+            time_limit_s: Some(f64::NAN),
+            ..RefineConfig::default()
+        },
+        RefineConfig {
+            dssim: 1.5,
+            ..RefineConfig::default()
+        },
     ];
     for c in bad {
         assert!(c.check().is_err(), "{c:?} must be refused");
     }
-    RefineConfig::default().check().expect("the defaults are valid");
+    RefineConfig::default()
+        .check()
+        .expect("the defaults are valid");
 }
 
 #[test]
 fn evidence_fusion_and_area_resize() {
     // Coverage 1/2 leaves the network's probability; full coverage raises it, none lowers it.
     for p in [0.1f32, 0.5, 0.9] {
-        assert!((fuse_evidence(p, 0.5) - p).abs() < 1e-5, "neutral evidence changes {p}");
-        assert!(fuse_evidence(p, 1.0) > p && fuse_evidence(p, 0.0) < p, "evidence has no effect on {p}");
+        assert!(
+            (fuse_evidence(p, 0.5) - p).abs() < 1e-5,
+            "neutral evidence changes {p}"
+        );
+        assert!(
+            fuse_evidence(p, 1.0) > p && fuse_evidence(p, 0.0) < p,
+            "evidence has no effect on {p}"
+        );
     }
     // Area resize keeps the mean and averages 2x2 blocks exactly.
     let img: Vec<f32> = (0..4 * 6).map(|v| v as f32).collect();
     let r = resize_area(&img, 4, 6, 1, 2, 3);
     assert_eq!(r[0], (0.0 + 1.0 + 4.0 + 5.0) / 4.0, "2x2 block mean");
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-    assert!((mean(&r) - mean(&img)).abs() < 1e-5, "area resize keeps the mean");
+    assert!(
+        (mean(&r) - mean(&img)).abs() < 1e-5,
+        "area resize keeps the mean"
+    );
 }
 
 // ---- End to end on a tiny synthetic scene (oracle start, then perturbed) ----
@@ -443,7 +493,11 @@ fn observed_psnr(rec: &Reconstruction, recorded: &[Vec<f32>]) -> f64 {
     use nemosplat_scene::scene4d::Water;
     let mut acc = (0.0, 0usize);
     for (i, r) in recorded.iter().enumerate() {
-        let m = rec.frames[i].maps.load(rec.width, rec.height).unwrap().medium;
+        let m = rec.frames[i]
+            .maps
+            .load(rec.width, rec.height)
+            .unwrap()
+            .medium;
         let mut scene = rec.scene.clone();
         scene.frames[i].medium = Some(m);
         let out = scene.render_frame(i, Water::With).unwrap();
@@ -481,7 +535,12 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
     }
     let before = observed_psnr(&rec, &recorded);
     let err_before: Vec<(f64, f64)> = (1..6)
-        .map(|i| pose_error(&rec.frames[i].cam_from_world, &truth.frames[i].cam_from_world))
+        .map(|i| {
+            pose_error(
+                &rec.frames[i].cam_from_world,
+                &truth.frames[i].cam_from_world,
+            )
+        })
         .collect();
     let cfg = RefineConfig {
         steps: 360,
@@ -491,13 +550,22 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
     let report = refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
     let after = observed_psnr(&rec, &recorded);
     let err_after: Vec<(f64, f64)> = (1..6)
-        .map(|i| pose_error(&rec.frames[i].cam_from_world, &truth.frames[i].cam_from_world))
+        .map(|i| {
+            pose_error(
+                &rec.frames[i].cam_from_world,
+                &truth.frames[i].cam_from_world,
+            )
+        })
         .collect();
     let b_err = |r: &Reconstruction| -> f64 {
         r.frames
             .iter()
             .zip(&truth.frames)
-            .map(|(a, b)| (0..3).map(|c| f64::from((a.b_inf[c] - b.b_inf[c]).abs())).sum::<f64>())
+            .map(|(a, b)| {
+                (0..3)
+                    .map(|c| f64::from((a.b_inf[c] - b.b_inf[c]).abs()))
+                    .sum::<f64>()
+            })
             .sum::<f64>()
             / (3 * r.frames.len()) as f64
     };
@@ -511,7 +579,13 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
     // perturbation, and the veiling light returns to within 0.03 of the truth (perturbed 0.06).
     assert!(after >= before + 3.0, "PSNR {before:.2} -> {after:.2} dB");
     for (i, (b, a)) in err_before.iter().zip(&err_after).enumerate() {
-        assert!(a.0 < 0.6 * b.0, "frame {}: rotation error {:.4} -> {:.4} rad", i + 1, b.0, a.0);
+        assert!(
+            a.0 < 0.6 * b.0,
+            "frame {}: rotation error {:.4} -> {:.4} rad",
+            i + 1,
+            b.0,
+            a.0
+        );
     }
     assert!(b_err(&rec) < 0.03, "B_inf error {:.4}", b_err(&rec));
 }
@@ -539,12 +613,27 @@ fn held_out_pixels_change_only_their_own_pose_and_same_seed_same_bytes() {
         *v = 1.0 - *v;
     }
     let b = run(&changed);
-    assert_eq!(a.scene.static_set, again.scene.static_set, "same input and seed, other Gaussians");
-    assert_eq!(a.scene.static_set, b.scene.static_set, "a held-out frame's pixels moved the static set");
+    assert_eq!(
+        a.scene.static_set, again.scene.static_set,
+        "same input and seed, other Gaussians"
+    );
+    assert_eq!(
+        a.scene.static_set, b.scene.static_set,
+        "a held-out frame's pixels moved the static set"
+    );
     for i in [0, 2, 4] {
-        assert_eq!(a.scene.dynamic[i], b.scene.dynamic[i], "frame {i}'s dynamic set moved");
-        assert_eq!(a.frames[i].cam_from_world, b.frames[i].cam_from_world, "fitted pose {i} moved");
-        assert_eq!(a.frames[i].b_inf, b.frames[i].b_inf, "fitted medium {i} moved");
+        assert_eq!(
+            a.scene.dynamic[i], b.scene.dynamic[i],
+            "frame {i}'s dynamic set moved"
+        );
+        assert_eq!(
+            a.frames[i].cam_from_world, b.frames[i].cam_from_world,
+            "fitted pose {i} moved"
+        );
+        assert_eq!(
+            a.frames[i].b_inf, b.frames[i].b_inf,
+            "fitted medium {i} moved"
+        );
     }
     assert_ne!(
         a.frames[3].cam_from_world, b.frames[3].cam_from_world,

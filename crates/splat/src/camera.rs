@@ -8,6 +8,11 @@ use crate::real::{cast4, invert4, Mat4, Real};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// The largest image side a camera may have (a render allocates ~100 bytes a pixel).
+pub const MAX_IMAGE_SIDE: usize = 16_384;
+/// The most pixels an image may have (8K x 8K).
+pub const MAX_IMAGE_PIXELS: usize = 8192 * 8192;
+
 /// gsplat's default near plane.
 pub const DEFAULT_NEAR: f64 = 0.01;
 /// gsplat's default far plane.
@@ -34,6 +39,15 @@ impl<T: Real> Camera<T> {
         if self.width == 0 || self.height == 0 {
             return Err(SplatError::Camera(format!(
                 "image size {}x{} is empty",
+                self.width, self.height
+            )));
+        }
+        if self.width > MAX_IMAGE_SIDE
+            || self.height > MAX_IMAGE_SIDE
+            || self.width * self.height > MAX_IMAGE_PIXELS
+        {
+            return Err(SplatError::Camera(format!(
+                "image size {}x{} is beyond the limit ({MAX_IMAGE_SIDE} a side, {MAX_IMAGE_PIXELS} pixels)",
                 self.width, self.height
             )));
         }

@@ -241,8 +241,9 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
         })?;
     let n = vertex.count;
     let np = vertex.props.len();
-    // Decode the vertex rows into f64 values.
-    let mut rows = vec![0f64; n * np];
+    // Decode the vertex rows into f64 values, allocated only once the body is known to hold
+    // them (a header's count is not trusted).
+    let mut rows: Vec<f64> = Vec::new();
     match h.format {
         PlyFormat::Ascii => {
             let text = std::str::from_utf8(&bytes[h.body_start..])
@@ -262,6 +263,15 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             for _ in 0..skip {
                 toks.next();
             }
+            // An ASCII value takes at least one character and a separator.
+            let body = bytes.len().saturating_sub(h.body_start);
+            if n.checked_mul(2 * np).is_none_or(|need| need > body + 1) {
+                return Err(err(format!(
+                    "truncated (or a lying header): the header claims {n} vertices of {np} values, \
+                     the body has {body} bytes"
+                )));
+            }
+            rows = vec![0f64; n * np];
             for r in 0..n {
                 for (c, (name, _)) in vertex.props.iter().enumerate() {
                     let t = toks.next().ok_or_else(|| {
@@ -290,7 +300,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
                 off += e.count * e.props.iter().map(|p| p.1.size()).sum::<usize>();
             }
             let row_bytes: usize = vertex.props.iter().map(|p| p.1.size()).sum();
-            let need_bytes = n * row_bytes;
+            let need_bytes = n.saturating_mul(row_bytes);
             let have = bytes.len().saturating_sub(off);
             if have < need_bytes {
                 let r = have / row_bytes.max(1);
@@ -312,6 +322,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
                      vertex {r} ends inside property `{prop}`"
                 )));
             }
+            rows = vec![0f64; n * np];
             for r in 0..n {
                 let mut o = off + r * row_bytes;
                 for (c, (_, t)) in vertex.props.iter().enumerate() {

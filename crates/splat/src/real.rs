@@ -1,5 +1,5 @@
 //! The scalar type the rasterizer is generic over: `f32` for speed, `f64` for finite-difference
-//! gradient checks (DEVELOPERS.md, "gradients twice").
+//! gradient checks (gradients are checked twice: against the fixtures and against f64 finite differences).
 
 use num_traits::Float;
 use std::fmt::{Debug, Display};

@@ -1,7 +1,7 @@
 //! Plain reference implementation of the compositing step: a per-pixel loop over every visible
 //! Gaussian in global depth order, with no tiles, no boxes and no early skips, and a backward pass
 //! that stores each pixel's contributors and runs the suffix recurrences without division.
-//! It exists to check the tile rasterizer (DEVELOPERS.md, style 1); it is slow on purpose.
+//! It exists to check the tile rasterizer (the project's style rule 1: every fast kernel has a plain reference beside it); it is slow on purpose.
 
 use crate::camera::Camera;
 use crate::error::Result;

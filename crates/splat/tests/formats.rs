@@ -278,3 +278,41 @@ fn splat_round_trip_is_within_quantisation() {
         "{e}"
     );
 }
+
+#[test]
+fn sizes_in_headers_are_checked_before_allocating() {
+    // A PLY whose header claims ~1e12 vertices: an error naming the file, not an abort.
+    let dir = tempfile::tempdir().unwrap();
+    for fmt in ["binary_little_endian", "ascii"] {
+        let p = dir.path().join(format!("huge_{fmt}.ply"));
+        let props: String = [
+            "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+            "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
+        ]
+        .iter()
+        .map(|p| format!("property float {p}\n"))
+        .collect();
+        let header =
+            format!("ply\nformat {fmt} 1.0\nelement vertex 999999999999\n{props}end_header\n");
+        let mut bytes = header.into_bytes();
+        bytes.extend_from_slice(&[0u8; 64]);
+        std::fs::write(&p, &bytes).unwrap();
+        let e = nemosplat_splat::ply::read_ply(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("huge_") && e.contains("999999999999"),
+            "{fmt}: {e}"
+        );
+    }
+    // A camera of 1e8 x 1e8 pixels is refused by its size.
+    let p = dir.path().join("camera.json");
+    std::fs::write(
+        &p,
+        r#"{"width": 100000000, "height": 100000000, "fx": 1, "fy": 1, "cx": 0, "cy": 0,
+            "cam_from_world": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
+    )
+    .unwrap();
+    let e = nemosplat_splat::CameraFile::read(&p)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("camera.json") && e.contains("limit"), "{e}");
+}

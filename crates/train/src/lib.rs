@@ -4,8 +4,12 @@
 //! differentiable composed ops only (candle's fused softmax / layer-norm / sigmoid drop
 //! gradients), with their weights in one serde config ([`losses::LossWeights`]).
 //!
-//! What is not (yet): the two-stage schedule, the optimiser, checkpoints and the `train`
-//! command; no model weights are trained or shipped by this crate so far.
+//! Also: clips from dataset sequences ([`data`]), the staged schedule and its steps
+//! ([`trainer`], [`step`]), AdamW with open state ([`optim`]), parameter groups and LoRA
+//! ([`params`]); checkpoints with exact resume and the LoRA-merged export.
+//!
+//! What it does not do: inference (`nemosplat-pipeline`), or the test-time refinement, which
+//! optimises one scene rather than the network (`nemosplat_pipeline::refinement`).
 
 pub mod data;
 pub mod losses;

@@ -16,6 +16,7 @@
 //! inside the rendering loss it restates that loss for fixed geometry).
 
 pub mod adam;
+pub mod budget;
 pub mod medium_field;
 pub mod objective;
 
@@ -118,6 +119,9 @@ pub struct RefineConfig {
     pub densify_grad: f32,
     /// At most this many static Gaussians (densification stops there).
     pub max_gaussians: usize,
+    /// The feed-forward static set is merged to at most this many Gaussians before the
+    /// refinement ([`budget`]): what sets the time per step.
+    pub init_gaussians: usize,
     /// Gaussians below this opacity are pruned (3DGS: 0.005).
     pub prune_opacity: f32,
     /// Every this many steps the opacities are reset to at most 0.01 (3DGS: 3000; 0 = never:
@@ -135,7 +139,7 @@ pub struct RefineConfig {
 impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
-            steps: 1500,
+            steps: 500,
             time_limit_s: None,
             seed: 0,
             max_width: 320,
@@ -149,7 +153,8 @@ impl Default for RefineConfig {
             densify_until: 0.6,
             densify_every: 100,
             densify_grad: 0.0002,
-            max_gaussians: 400_000,
+            max_gaussians: 200_000,
+            init_gaussians: 60_000,
             prune_opacity: 0.005,
             opacity_reset_every: 0,
             water_alpha: 0.5,
@@ -785,7 +790,10 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
     let fx = median(rec.frames.iter().map(|f| f.intrinsics.fx).collect());
     let fy = median(rec.frames.iter().map(|f| f.intrinsics.fy).collect());
     let params = SceneParams {
-        static_g: with_sh_degree(&rec.scene.static_set.to_splat(), cfg.sh_degree),
+        static_g: with_sh_degree(
+            &budget::merge_to_budget(&rec.scene.static_set, cfg.init_gaussians).to_splat(),
+            cfg.sh_degree,
+        ),
         dynamic: rec
             .scene
             .dynamic
@@ -1079,6 +1087,15 @@ fn optimise(
             report.curve.push((step, fl.loss, fl.l1, fl.ssim));
         }
         report.steps_done = step + 1;
+        if step % 100 == 0 {
+            tracing::info!(
+                step,
+                loss = fl.loss,
+                static_gaussians = p.static_g.len(),
+                seconds = t0.elapsed().as_secs_f64(),
+                "refinement"
+            );
+        }
         progress(step + 1, total, fl.loss);
     }
     report.static_after = p.static_g.len();
@@ -1319,6 +1336,23 @@ fn write_back(
     Ok(())
 }
 
+/// The contact sheet's frames as the feed-forward scene renders them (`I_obs`, `J_GS`).
+fn feed_forward_thumbs(rec: &Reconstruction) -> Result<Vec<(usize, [Vec<f32>; 2])>> {
+    use nemosplat_scene::scene4d::{Content, Water};
+    let mut out = Vec::new();
+    for i in crate::outputs::contact_frames(rec.frames.len()) {
+        let m = rec.frames[i].maps.load(rec.width, rec.height)?.medium;
+        let r = rec.scene.render(
+            &rec.scene.frames[i].camera,
+            Content::WithDynamicOf(i),
+            Water::With,
+            Some(&m),
+        )?;
+        out.push((i, [r.observed.unwrap_or_default(), r.clean]));
+    }
+    Ok(out)
+}
+
 /// The test-time refinement of `rec` against its recorded frames (`[H, W, 3]` each, the
 /// reconstruction's size), held-out frames left out of every fit but their own pose.
 /// `progress(step, steps, loss)`.
@@ -1338,6 +1372,7 @@ pub fn refine(
         ));
     }
     let mut pp = prepare(rec, recorded, cfg)?;
+    rec.feed_forward_thumbs = feed_forward_thumbs(rec)?;
     let t_prep = t0.elapsed().as_secs_f64();
     let mut report = optimise(&mut pp, &fitted, cfg, &mut progress)?;
     let t1 = Instant::now();
