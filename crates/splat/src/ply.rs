@@ -243,7 +243,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
     let np = vertex.props.len();
     // Decode the vertex rows into f64 values, allocated only once the body is known to hold
     // them (a header's count is not trusted).
-    let mut rows: Vec<f64> = Vec::new();
+    let mut rows: Vec<f64>;
     match h.format {
         PlyFormat::Ascii => {
             let text = std::str::from_utf8(&bytes[h.body_start..])
