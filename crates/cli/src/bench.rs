@@ -49,6 +49,7 @@ pub struct BenchRefineArgs {
 /// against.
 fn bench_refine(a: &BenchRefineArgs) -> Result<()> {
     use nemosplat_pipeline::refine::{guided_filter, guided_filter_reference};
+    println!("{}", nemosplat_splat::simd::machine_line());
     println!(
         "nemosplat bench refine: guided filter (colour guide), radius {} of the width, eps 1e-5; {} timed runs per size (median), {} rayon threads",
         a.radius,
@@ -313,6 +314,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             rows.push(row);
         }
     }
+    println!("{}", nemosplat_splat::simd::machine_line());
     println!(
         "nemosplat bench render: {} rayon threads, kernels: forward {:?}, backward {:?}; {} timed runs per cell (median), SH degree 3",
         threads,

@@ -195,6 +195,7 @@ pub fn run(a: &BenchModelArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
+    println!("{}", nemosplat_splat::simd::machine_line());
     println!(
         "geometry estimator, random weights, f32, {} threads; batch of {} frames, median of {} streaming steps",
         rayon::current_num_threads(),

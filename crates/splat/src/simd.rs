@@ -119,3 +119,28 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
+
+/// The CPU's model name (`/proc/cpuinfo`'s first `model name`; "unknown CPU" elsewhere), for
+/// benchmark tables: timings mean nothing without the machine.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// One line naming the machine for a benchmark table: CPU, SIMD level the kernels run, cores.
+pub fn machine_line() -> String {
+    format!(
+        "machine: {}, kernels at {:?} (best available {:?}), {} rayon threads",
+        cpu_model(),
+        level(),
+        detect(),
+        rayon::current_num_threads()
+    )
+}
