@@ -85,3 +85,16 @@ pub fn keep_freed_pages() {
     // SAFETY: sets a process-wide allocator option; valid at any time.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };
 }
+
+/// The counting allocator as the benchmarks' heap meter.
+#[derive(Debug)]
+pub struct Meter;
+
+impl nemosplat_splat::bench::PeakMeter for Meter {
+    fn reset(&self) {
+        reset_peak();
+    }
+    fn peak(&self) -> usize {
+        peak()
+    }
+}

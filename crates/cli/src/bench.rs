@@ -8,7 +8,7 @@
 use crate::alloc;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
+use nemosplat_splat::bench::median;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
@@ -120,21 +120,16 @@ fn parse_size(size: &str) -> Result<(usize, usize)> {
         .with_context(|| format!("bad size `{size}` (expected WxH)"))
 }
 
-/// The benchmark camera: identity pose, focal 0.8 * width, centred principal point.
-pub fn bench_camera(w: usize, h: usize) -> Camera<f32> {
-    Camera::looking_forward(w, h, 0.8 * w as f32)
-}
-
 fn write_scene(a: &BenchSceneArgs) -> Result<()> {
     let (w, h) = parse_size(&a.size)?;
-    let g = bench_scene(a.n, a.seed);
+    let g = nemosplat_splat::bench::scene(a.n, a.seed);
     nemosplat_splat::ply::write_ply(
         &a.out,
         &g,
         nemosplat_splat::ply::PlyFormat::BinaryLittleEndian,
     )?;
     if let Some(p) = &a.camera {
-        let c = bench_camera(w, h);
+        let c = nemosplat_splat::bench::camera(w, h);
         let file = nemosplat_splat::CameraFile {
             width: w,
             height: h,
@@ -169,62 +164,6 @@ pub struct BenchRenderArgs {
     pub json: Option<std::path::PathBuf>,
 }
 
-/// Random benchmark scene (see the module doc).
-pub fn bench_scene(n: usize, seed: u64) -> Gaussians<f32> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut g = Gaussians::empty(3);
-    g.means.reserve(3 * n);
-    g.sh.reserve(48 * n);
-    let (tx, ty) = (0.625f32, 0.47f32);
-    for _ in 0..n {
-        let z: f32 = rng.gen_range(2.0..10.0);
-        g.means
-            .extend([rng.gen_range(-tx..tx) * z, rng.gen_range(-ty..ty) * z, z]);
-        for _ in 0..4 {
-            g.quats_wxyz.push(rng.gen_range(-1.0f32..1.0));
-        }
-        let ang = rng.gen_range(0.0008f32.ln()..0.008f32.ln()).exp();
-        for _ in 0..3 {
-            g.log_scales
-                .push((ang * z * rng.gen_range(0.5f32..1.5)).ln());
-        }
-        g.opacity_logits.push(rng.gen_range(-2.0..3.0));
-        for k in 0..16 {
-            let s = if k == 0 { 1.0 } else { 0.15 };
-            for _ in 0..3 {
-                g.sh.push(rng.gen_range(-s..s));
-            }
-        }
-    }
-    g
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v[v.len() / 2]
-}
-
-#[derive(Debug, serde::Serialize)]
-struct Row {
-    gaussians: usize,
-    width: usize,
-    height: usize,
-    visible: usize,
-    intersections: usize,
-    forward_ms: f64,
-    forward_backward_ms: f64,
-    gaussians_per_s: f64,
-    /// Median of `Render::composite_weights`.
-    weights_ms: f64,
-    peak_forward_mib: f64,
-    peak_forward_backward_mib: f64,
-    /// Medians of the forward phases: project, bin, rasterize, compose.
-    phases_ms: [f64; 4],
-}
-
 /// Runs the benchmark and prints the table.
 pub fn run(cmd: &BenchCommand) -> Result<()> {
     let a = match cmd {
@@ -238,78 +177,8 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
     for size in &a.sizes {
         let (w, h) = parse_size(size)?;
-        let cam = bench_camera(w, h);
         for &n in &a.counts {
-            let g = bench_scene(n, 1);
-            let s = RenderSettings::<f32>::default();
-            let cot_rgb = vec![0.3f32; 3 * w * h];
-            let cot_a = vec![-0.1f32; w * h];
-            let cot_d = vec![0.01f32; w * h];
-            let cot = Cotangents {
-                rgb: Some(&cot_rgb),
-                alpha: Some(&cot_a),
-                depth: Some(&cot_d),
-                depth_expected: None,
-            };
-            // Warm-up, then timed runs; peak heap includes the scene and the cotangent images.
-            let r = render(&g, &cam, &s)?;
-            let (visible, isect) = (r.num_visible(), r.num_intersections());
-            drop(r);
-            let mut fwd = Vec::new();
-            let mut phases: [Vec<f64>; 4] = Default::default();
-            alloc::reset_peak();
-            for _ in 0..a.repeats {
-                let t = Instant::now();
-                let r = render(&g, &cam, &s)?;
-                fwd.push(t.elapsed().as_secs_f64() * 1e3);
-                let tm = r.timings;
-                for (v, x) in
-                    phases
-                        .iter_mut()
-                        .zip([tm.project_ms, tm.bin_ms, tm.raster_ms, tm.compose_ms])
-                {
-                    v.push(x);
-                }
-                drop(r);
-            }
-            let phases = phases.map(median);
-            let peak_f = alloc::peak();
-            let mut fb = Vec::new();
-            alloc::reset_peak();
-            for _ in 0..a.repeats {
-                let t = Instant::now();
-                let r = render(&g, &cam, &s)?;
-                let gr = render_backward(&g, &cam, &s, &r, &cot)?;
-                fb.push(t.elapsed().as_secs_f64() * 1e3);
-                drop((r, gr));
-            }
-            let peak_fb = alloc::peak();
-            // The per-pixel compositing weights (the oracle's colour fit reads them once per
-            // frame), after a forward pass.
-            let r = render(&g, &cam, &s)?;
-            let mut cw = Vec::new();
-            for _ in 0..a.repeats {
-                let t = Instant::now();
-                let w = r.composite_weights();
-                cw.push(t.elapsed().as_secs_f64() * 1e3);
-                drop(w);
-            }
-            drop(r);
-            let f = median(fwd);
-            let row = Row {
-                gaussians: n,
-                width: w,
-                height: h,
-                visible,
-                intersections: isect,
-                forward_ms: f,
-                forward_backward_ms: median(fb),
-                weights_ms: median(cw),
-                gaussians_per_s: n as f64 / (f / 1e3),
-                peak_forward_mib: mib(peak_f),
-                peak_forward_backward_mib: mib(peak_fb),
-                phases_ms: phases,
-            };
+            let row = nemosplat_splat::bench::measure(n, w, h, a.repeats, &alloc::Meter)?;
             tracing::info!(?row, "measured");
             rows.push(row);
         }

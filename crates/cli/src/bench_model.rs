@@ -8,6 +8,7 @@ use anyhow::{bail, Result};
 use candle_core::{DType, Device, Tensor};
 use clap::Args;
 use nemosplat_model::{CachePolicy, CameraStream, GeometryConfig, GeometryNet, RandomInit};
+use nemosplat_splat::bench::median;
 use std::time::Instant;
 
 /// Arguments of `nemosplat bench model`.
@@ -57,11 +58,6 @@ struct Row {
     stream_peak_mib: f64,
     cache_mib_per_frame: f64,
     memory: Vec<MemRow>,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 fn mib(b: usize) -> f64 {

@@ -5,8 +5,10 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use nemosplat_data::{Overwrite, Sequence};
+use nemosplat_pipeline::network;
 use nemosplat_pipeline::oracle::{self, OracleConfig};
 use nemosplat_pipeline::outputs;
+use nemosplat_pipeline::refine::MaskRefine;
 use nemosplat_pipeline::refinement::{
     self, CameraRefine, Holdout, MediumRefine, RefineConfig, SplitUpdate,
 };
@@ -50,8 +52,8 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub novel_stamps_from: Option<PathBuf>,
     /// Ablation: `all-static` puts every Gaussian in the static scene (no disentangler).
-    #[arg(long, value_enum, default_value_t = PartitionArg::Disentangler)]
-    pub partition: PartitionArg,
+    #[arg(long, value_enum, default_value_t = network::Partition::Disentangler)]
+    pub partition: network::Partition,
     /// Dynamic-mask threshold on the fused probability (default: the model's `fusion.tau`,
     /// 0.5 unless calibrated).
     #[arg(long)]
@@ -68,8 +70,8 @@ pub struct ReconstructArgs {
     /// Oracle mode: which silhouette pixels (those with the depth of one side) join the static
     /// scene: the far side is the background strip that parallax uncovers in novel views; the
     /// near side is the foreground's rim, whose blended colour other views show as a fringe.
-    #[arg(long, value_enum, default_value_t = EdgeFillArg::FarSide)]
-    pub edge_fill: EdgeFillArg,
+    #[arg(long, value_enum, default_value_t = oracle::EdgeFill::FarSide)]
+    pub edge_fill: oracle::EdgeFill,
     /// Gaussian size in pixels of footprint, in oracle mode.
     #[arg(long, default_value_t = 0.2)]
     pub footprint_px: f32,
@@ -93,8 +95,8 @@ pub struct ReconstructArgs {
     pub colour_fit_static_weight: f32,
     /// Network mode: refine the dynamic probability on the frame's colour edges (guided filter)
     /// before the threshold, or use the network's, resized.
-    #[arg(long, value_enum, default_value_t = MaskRefineArg::Guided)]
-    pub mask_refine: MaskRefineArg,
+    #[arg(long, value_enum, default_value_t = MaskRefine::Guided)]
+    pub mask_refine: MaskRefine,
     /// The refinement's window radius, as a fraction of the frame width.
     #[arg(long, default_value_t = nemosplat_pipeline::network::NetworkConfig::default().mask_refine_radius)]
     pub mask_refine_radius: f32,
@@ -142,11 +144,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         footprint_px: a.footprint_px,
         frame_pull: a.frame_pull,
         edge_conf_penalty: a.edge_conf_penalty,
-        edge_fill: match a.edge_fill {
-            EdgeFillArg::Off => oracle::EdgeFill::Off,
-            EdgeFillArg::FarSide => oracle::EdgeFill::FarSide,
-            EdgeFillArg::BothSides => oracle::EdgeFill::BothSides,
-        },
+        edge_fill: a.edge_fill,
         colour_fit: (a.colour_fit_steps > 0).then(|| nemosplat_scene::fit::FitConfig {
             iterations: a.colour_fit_steps,
             order: match a.colour_fit_order {
@@ -189,8 +187,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
 }
 
 fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
-    use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
-    use nemosplat_pipeline::network::{self, NetworkConfig};
+    use nemosplat_pipeline::network::NetworkConfig;
     let model = match &a.model {
         Some(m) => m.clone(),
         None => {
@@ -225,93 +222,33 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
             )
         }
     };
-    let (cfg_name, path) = match NemoSplatConfig::preset(model) {
-        Some(_) => (model.clone(), None),
-        None => (a.config.clone(), Some(PathBuf::from(model))),
-    };
-    // A trained model carries its configuration beside it (`model.json`).
-    let beside = path
-        .as_ref()
-        .map(|p| nemosplat_model::Checkpoint::config_beside(p));
-    let mut cfg = match beside.as_ref().filter(|j| j.is_file()) {
-        Some(j) => {
-            let text =
-                std::fs::read_to_string(j).with_context(|| format!("reading {}", j.display()))?;
-            serde_json::from_str::<NemoSplatConfig>(&text)
-                .with_context(|| format!("{}: not a NemoSplat configuration", j.display()))?
-        }
-        None => match NemoSplatConfig::preset(&cfg_name) {
-            Some(c) => c,
-            None => bail!("unknown configuration {cfg_name:?} (tiny, small, full)"),
-        },
-    };
-    use nemosplat_model::text::{ClipText, MiniLm, TextEncoder};
-    let encoder: Option<Box<dyn TextEncoder>> = match (&a.prompt, &a.clip) {
-        (None, _) => None,
-        (Some(_), Some(dir)) => {
-            Some(Box::new(ClipText::load(dir).with_context(|| {
-                format!("loading CLIP's text tower from {}", dir.display())
-            })?))
-        }
-        (Some(_), None) => {
-            let dir = MiniLm::default_dir();
-            Some(Box::new(MiniLm::load(&dir).with_context(|| {
-                format!(
-                    "loading the MiniLM text encoder from {} (run scripts/fetch_minilm.sh)",
-                    dir.display()
-                )
-            })?))
-        }
-    };
-    if let Some(e) = &encoder {
-        // The embedding width follows the encoder.
-        cfg.disentangler.embed_dim = e.dim();
-    }
     let t0 = std::time::Instant::now();
-    let net = match &path {
-        None => {
-            tracing::warn!(config = %cfg_name, "random weights: the outputs exercise the pipeline, they mean nothing");
-            eprintln!("warning: --model {cfg_name}: seeded random weights (pipeline test; nothing is learned)");
-            let src = nemosplat_model::RandomInit {
-                seed: 7,
-                dtype: candle_core::DType::F32,
-                device: candle_core::Device::Cpu,
-            };
-            NemoSplatNet::from_source(&src, &cfg)?
-        }
-        Some(p) => {
-            let ck = nemosplat_model::Checkpoint::from_safetensors(
-                p,
-                candle_core::DType::F32,
-                &candle_core::Device::Cpu,
-            )?;
-            let net = NemoSplatNet::from_source(&ck, &cfg)?;
-            ck.finish(&nemosplat_model::geometry::IGNORED_PREFIXES)?;
-            net
-        }
-    };
-    let text = match (&a.prompt, &encoder) {
-        (Some(p), Some(enc)) => Some(candle_core::Tensor::from_vec(
-            enc.encode(p)?,
-            enc.dim(),
-            &candle_core::Device::Cpu,
-        )?),
-        _ => None,
-    };
+    let resolved = nemosplat_model::resolve::resolve(&nemosplat_model::resolve::ModelRequest {
+        model,
+        config: &a.config,
+        prompt: a.prompt.as_deref(),
+        clip: a.clip.as_deref(),
+    })?;
+    if resolved.random_weights {
+        tracing::warn!(config = %model, "random weights: the outputs exercise the pipeline, they mean nothing");
+        eprintln!(
+            "warning: --model {model}: seeded random weights (pipeline test; nothing is learned)"
+        );
+    }
+    let (net, cfg, beside, text) = (
+        resolved.net,
+        resolved.config,
+        resolved.config_file,
+        resolved.text,
+    );
     let load_s = t0.elapsed().as_secs_f64();
     let ncfg = NetworkConfig {
         cache: nemosplat_model::CachePolicy::Window { recent: a.window },
         stride: a.stride,
         max_frames: a.max_frames,
-        partition: match a.partition {
-            PartitionArg::Disentangler => network::Partition::Disentangler,
-            PartitionArg::AllStatic => network::Partition::AllStatic,
-        },
+        partition: a.partition,
         tau: a.tau.unwrap_or(cfg.fusion.tau),
-        mask_refine: match a.mask_refine {
-            MaskRefineArg::Off => nemosplat_pipeline::refine::MaskRefine::Off,
-            MaskRefineArg::Guided => nemosplat_pipeline::refine::MaskRefine::Guided,
-        },
+        mask_refine: a.mask_refine,
         mask_refine_radius: a.mask_refine_radius,
         mask_refine_eps: a.mask_refine_eps,
         holdout_every: a.refinement.holdout_every,
@@ -386,12 +323,15 @@ pub struct RefineFlags {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Ablations of the refinement: camera refinement, the medium, the split update.
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_camera: ToggleArg,
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_medium: ToggleArg,
-    #[arg(long, value_enum, default_value_t = ToggleArg::On)]
-    pub refine_split: ToggleArg,
+    /// [default: on]
+    #[arg(long, value_enum)]
+    pub refine_camera: Option<ToggleArg>,
+    /// [default: on]
+    #[arg(long, value_enum)]
+    pub refine_medium: Option<ToggleArg>,
+    /// The multi-view split update [default: off; it lowers the mask IoU as built].
+    #[arg(long, value_enum)]
+    pub refine_split: Option<ToggleArg>,
 }
 
 /// An ablation switch.
@@ -419,15 +359,27 @@ pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
         c.time_limit_s = a.refine_time;
     }
     c.seed = a.seed;
-    let off = |t: ToggleArg| t == ToggleArg::Off;
-    if off(a.refine_camera) {
-        c.camera = CameraRefine::Off;
+    let on = |t: ToggleArg| t == ToggleArg::On;
+    if let Some(t) = a.refine_camera {
+        c.camera = if on(t) {
+            CameraRefine::PosesAndFocal
+        } else {
+            CameraRefine::Off
+        };
     }
-    if off(a.refine_medium) {
-        c.medium = MediumRefine::Off;
+    if let Some(t) = a.refine_medium {
+        c.medium = if on(t) {
+            MediumRefine::Physical
+        } else {
+            MediumRefine::Off
+        };
     }
-    if off(a.refine_split) {
-        c.split = SplitUpdate::Off;
+    if let Some(t) = a.refine_split {
+        c.split = if on(t) {
+            SplitUpdate::Consistency
+        } else {
+            SplitUpdate::Off
+        };
     }
     Ok(c)
 }
@@ -507,30 +459,6 @@ pub fn refine_and_score(
         )?);
     }
     Ok(())
-}
-
-/// `refine::MaskRefine` on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum MaskRefineArg {
-    Off,
-    Guided,
-}
-
-/// The static / dynamic split of network mode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum PartitionArg {
-    /// By the disentangler's dynamic probability.
-    Disentangler,
-    /// Every Gaussian static (the "without disentangler" ablation).
-    AllStatic,
-}
-
-/// `oracle::EdgeFill` on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum EdgeFillArg {
-    Off,
-    FarSide,
-    BothSides,
 }
 
 /// `nemosplat_scene::fit::FitOrder` on the command line.

@@ -33,6 +33,7 @@ pub mod nemosplat;
 pub mod ops;
 pub mod pose;
 pub mod preprocess;
+pub mod resolve;
 pub mod text;
 pub mod tokenizer;
 

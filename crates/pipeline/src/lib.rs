@@ -14,6 +14,7 @@ pub mod oracle;
 pub mod outputs;
 pub mod refine;
 pub mod refinement;
+pub mod scoring;
 
 /// Errors of the pipeline.
 #[derive(Debug, thiserror::Error)]
@@ -24,6 +25,8 @@ pub enum PipelineError {
     Scene(#[from] nemosplat_scene::SceneError),
     #[error(transparent)]
     Splat(#[from] nemosplat_splat::SplatError),
+    #[error(transparent)]
+    Eval(#[from] nemosplat_eval::EvalError),
     #[error("medium: {0}")]
     Medium(#[from] nemosplat_medium::MediumError),
     #[error("{0}")]

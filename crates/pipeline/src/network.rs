@@ -72,6 +72,7 @@ fn default_refine_eps() -> f32 {
 /// The static / dynamic split (paper, Problem Formulation), or its ablation.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Partition {
     /// By the disentangler's (fused) dynamic probability and threshold `tau`.
     #[default]

@@ -69,6 +69,7 @@ pub struct OracleConfig {
 /// 39.77, far side 30.10 / 32.46 / 40.86, both sides 29.33 / 33.52 / 41.34.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum EdgeFill {
     /// Silhouette pixels stay with their frame.
     Off,

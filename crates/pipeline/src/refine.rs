@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 /// How `P_final` is refined before the threshold.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum MaskRefine {
     /// The network's probability, bilinearly resized to the frame.
     Off,

@@ -10,6 +10,7 @@
 //! GPU execution, densification or any optimiser of its own.
 
 pub mod autograd;
+pub mod bench;
 pub mod camera;
 pub mod error;
 pub mod gaussians;

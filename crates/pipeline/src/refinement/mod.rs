@@ -54,14 +54,17 @@ pub enum MediumRefine {
 }
 
 /// Whether the static / dynamic split is revised from multi-view consistency.
+///
+/// Off by default: measured on boulder_201 (`docs/BENCHMARKS.md`), the update as built lowers
+/// the dynamic-mask IoU from 0.795 to 0.565 and changes the novel views by less than 0.03 dB.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SplitUpdate {
     /// Dynamic Gaussians that neighbouring frames see where and as they are join the static
     /// set; the written masks fuse the refined dynamic coverage with the network's probability.
-    #[default]
     Consistency,
-    /// The network's split stays (ablation).
+    /// The network's split and masks stay.
+    #[default]
     Off,
 }
 
@@ -160,7 +163,7 @@ impl Default for RefineConfig {
             water_alpha: 0.5,
             camera: CameraRefine::PosesAndFocal,
             medium: MediumRefine::Physical,
-            split: SplitUpdate::Consistency,
+            split: SplitUpdate::Off,
             holdout_pose_steps: 60,
         }
     }
@@ -1304,7 +1307,17 @@ fn write_back(
             MediumRefine::Physical => p.medium.b_inf(near),
             MediumRefine::Off => [0.0; 3],
         };
-        maps.water = r.alpha.iter().map(|&a| a < cfg.water_alpha).collect();
+        // Coverage is read where the Gaussians were fitted (the working size, un-widened) and
+        // brought to the input size: at the input size the gaps between splats fitted smaller
+        // would read as open water.
+        let (ww, wh) = pp.work;
+        let cam_w = pp.params.camera(i, ww, wh);
+        let coverage = |g: &Gaussians<f32>| -> Result<Vec<f32>> {
+            let rw = render(g, &cam_w, &RenderSettings::default())?;
+            Ok(resize_area(&rw.alpha, ww, wh, 1, w, h))
+        };
+        let alpha = coverage(&concat(&pp.params.static_g, &pp.params.dynamic[near]))?;
+        maps.water = alpha.iter().map(|&a| a < cfg.water_alpha).collect();
         maps.depth = r
             .depth_expected
             .iter()
@@ -1312,10 +1325,10 @@ fn write_back(
             .map(|(&d, &wt)| if wt { rec.scene.water_depth } else { d })
             .collect();
         if cfg.split == SplitUpdate::Consistency {
-            let dyn_only = render(&p.dynamic[near], &cam, &RenderSettings::default())?;
+            let dyn_alpha = coverage(&pp.params.dynamic[near])?;
             maps.dynamic_prob = pp.net_prob[i]
                 .iter()
-                .zip(&dyn_only.alpha)
+                .zip(&dyn_alpha)
                 .map(|(&pn, &pe)| fuse_evidence(pn, pe))
                 .collect();
         }
