@@ -242,3 +242,38 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
         assert!(!bad.exists(), "no output for a bad {flag}");
     }
 }
+
+#[test]
+fn refine_and_holdout_options_are_checked_before_any_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let s = |p: &Path| p.display().to_string();
+    // A folder that is not a reconstruction.
+    let not_rec = tmp.path().join("frames");
+    std::fs::create_dir_all(&not_rec).unwrap();
+    let o = run(&["refine", &s(&not_rec), "--out", &s(&out)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "refine on a plain folder must fail");
+    assert!(err.contains("not a reconstruction"), "{err}");
+    assert!(!out.exists(), "nothing may be written");
+    // Bad refinement options, refused before the network runs.
+    for bad in [
+        vec!["--refine-steps", "0"],
+        vec!["--refine-time=-3"],
+        vec!["--holdout-every", "1"],
+    ] {
+        let mut args = vec![
+            "refine",
+            not_rec.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(bad.iter().copied());
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{bad:?} must be refused");
+        let flag = bad[0].split('=').next().unwrap_or(bad[0]);
+        assert!(err.contains(flag), "{bad:?}: {err}");
+        assert!(!out.exists(), "{bad:?}: nothing may be written");
+    }
+}
