@@ -2,12 +2,11 @@
 //! saw in training (seed 201), reconstructs it with the shipped model (`models/small`), scores
 //! the reconstruction (`eval`: ATE, PSNR / SSIM / LPIPS of the novel views) and runs the
 //! baseline comparison (`benchmark`), printing both tables. Each step is this binary's own
-//! subcommand, run in turn.
+//! subcommand, run in turn in this process.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
-use std::process::Command;
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {
@@ -31,17 +30,12 @@ pub struct DemoArgs {
     pub refine: bool,
 }
 
+/// One step, in this process: the subcommand's own code path, as a user would type it.
 fn step(what: &str, args: &[String]) -> Result<()> {
-    let exe = std::env::current_exe().context("locating the nemosplat binary")?;
     eprintln!("== {what}: nemosplat {}", args.join(" "));
-    let status = Command::new(&exe)
-        .args(args)
-        .status()
-        .with_context(|| format!("running {}", exe.display()))?;
-    if !status.success() {
-        bail!("{what} failed ({status})");
-    }
-    Ok(())
+    // Each step's printed peak heap is its own.
+    crate::alloc::reset_peak();
+    crate::run_args(args).with_context(|| format!("{what} failed"))
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {

@@ -88,7 +88,18 @@ fn run() -> Result<()> {
             .num_threads(t)
             .build_global()?;
     }
-    match &cli.command {
+    dispatch(&cli.command)
+}
+
+/// Runs `nemosplat ARGS...` in this process (what `demo` chains).
+pub(crate) fn run_args(args: &[String]) -> Result<()> {
+    let cli =
+        Cli::try_parse_from(std::iter::once("nemosplat".to_string()).chain(args.iter().cloned()))?;
+    dispatch(&cli.command)
+}
+
+fn dispatch(command: &Command) -> Result<()> {
+    match command {
         Command::Render(a) => render_cmd::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Quality(q) => quality_cmd::run(q),
