@@ -87,8 +87,8 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().iterations)]
     pub colour_fit_steps: usize,
     /// Oracle mode: what the colour fit fits first.
-    #[arg(long, value_enum, default_value_t = FitOrderArg::Combined)]
-    pub colour_fit_order: FitOrderArg,
+    #[arg(long, value_enum, default_value_t = nemosplat_scene::fit::FitOrder::Combined)]
+    pub colour_fit_order: nemosplat_scene::fit::FitOrder,
     /// Oracle mode, `--colour-fit-order combined`: weight of the static set alone against the
     /// frames' static pixels, relative to the frames as recorded.
     #[arg(long, default_value_t = nemosplat_scene::fit::FitConfig::default().static_weight)]
@@ -147,11 +147,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         edge_fill: a.edge_fill,
         colour_fit: (a.colour_fit_steps > 0).then(|| nemosplat_scene::fit::FitConfig {
             iterations: a.colour_fit_steps,
-            order: match a.colour_fit_order {
-                FitOrderArg::Joint => nemosplat_scene::fit::FitOrder::Joint,
-                FitOrderArg::StaticFirst => nemosplat_scene::fit::FitOrder::StaticFirst,
-                FitOrderArg::Combined => nemosplat_scene::fit::FitOrder::Combined,
-            },
+            order: a.colour_fit_order,
             static_weight: a.colour_fit_static_weight,
             ..Default::default()
         }),
@@ -459,18 +455,6 @@ pub fn refine_and_score(
         )?);
     }
     Ok(())
-}
-
-/// `nemosplat_scene::fit::FitOrder` on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum FitOrderArg {
-    /// Every colour at once against the frames as recorded.
-    Joint,
-    /// The static set alone against the frames' static pixels first (it then stands on its own
-    /// in novel views), then the frames' own Gaussians.
-    StaticFirst,
-    /// Both objectives at once.
-    Combined,
 }
 
 /// The shipped default model: `$NEMOSPLAT_MODEL`, else `models/small/model.safetensors.gz` of the

@@ -63,6 +63,7 @@ pub enum FitSpace {
 /// Which colours are fitted to what, in which order.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum FitOrder {
     /// Every colour at once against the frames rendered as recorded (static set and the frame's
     /// dynamic set). Where a frame's own Gaussians cover static ones (silhouettes, the rims of
