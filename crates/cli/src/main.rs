@@ -3,8 +3,8 @@
 //! `synth`, `benchmark`, `train`, `calibrate`, `bench`); `clap` lists them with `--help`.
 
 mod alloc;
-mod bench;
-mod bench_model;
+mod bench_cmd;
+mod bench_model_cmd;
 mod benchmark_cmd;
 mod calibrate_cmd;
 mod convert_cmd;
@@ -63,7 +63,7 @@ enum Command {
     Calibrate(calibrate_cmd::CalibrateArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
-    Bench(bench::BenchCommand),
+    Bench(bench_cmd::BenchCommand),
 }
 
 fn main() {
@@ -101,7 +101,7 @@ pub(crate) fn run_args(args: &[String]) -> Result<()> {
 fn dispatch(command: &Command) -> Result<()> {
     match command {
         Command::Render(a) => render_cmd::run(a),
-        Command::Bench(b) => bench::run(b),
+        Command::Bench(b) => bench_cmd::run(b),
         Command::Quality(q) => quality_cmd::run(q),
         Command::Synth(s) => synth_cmd::run(s),
         Command::Eval(e) => eval_cmd::run(e),

@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use nemosplat_splat::io_util::write_atomic;
+use nemosplat_splat::atomic_write::write_atomic;
 use nemosplat_splat::ply::read_ply;
 use nemosplat_splat::splat_format::read_splat;
 use nemosplat_splat::{render, CameraFile, Gaussians, RasterizeMode, Render, RenderSettings};

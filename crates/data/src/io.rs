@@ -43,7 +43,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
             std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
         }
     }
-    nemosplat_splat::io_util::write_atomic(path, bytes).map_err(|e| match e {
+    nemosplat_splat::atomic_write::write_atomic(path, bytes).map_err(|e| match e {
         nemosplat_splat::SplatError::Io { path, source } => DataError::Io { path, source },
         other => DataError::Invalid(other.to_string()),
     })

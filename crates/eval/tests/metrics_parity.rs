@@ -272,11 +272,11 @@ fn lpips_alex_and_vgg_match_every_image_pair() {
 fn the_checkpoint_reader_refuses_other_pickle_globals() {
     // PROTO 3, GLOBAL os.system, STOP.
     let hostile = b"\x80\x03cos\nsystem\n.";
-    let e = nemosplat_eval::ckpt::parse_ckpt("evil.ckpt", hostile).unwrap_err();
+    let e = nemosplat_eval::pickle::parse_ckpt("evil.ckpt", hostile).unwrap_err();
     assert!(
         e.to_string().contains("evil.ckpt") && e.to_string().contains("os.system"),
         "{e}"
     );
-    let e = nemosplat_eval::ckpt::parse_ckpt("short.ckpt", b"\x80\x03}").unwrap_err();
+    let e = nemosplat_eval::pickle::parse_ckpt("short.ckpt", b"\x80\x03}").unwrap_err();
     assert!(e.to_string().contains("short.ckpt"), "{e}");
 }

@@ -9,12 +9,12 @@
 //! What it does not do: the water (see the `medium` crate), scene partition and fusion (`scene`),
 //! GPU execution, densification or any optimiser of its own.
 
+pub mod atomic_write;
 pub mod autograd;
 pub mod bench;
 pub mod camera;
 pub mod error;
 pub mod gaussians;
-pub mod io_util;
 pub mod ply;
 pub mod project;
 pub mod raster;

@@ -3,9 +3,9 @@
 //! `f_rest_*` sorted by suffix and mapped channel-major to `[N, K, 3]`:
 //! `sh[n, k, c] = f_rest_{c*(K-1) + (k-1)}`. Stored values are the raw parameters.
 
+use crate::atomic_write::write_atomic;
 use crate::error::{Result, SplatError};
 use crate::gaussians::{num_sh_coeffs, Gaussians, MAX_SH_DEGREE};
-use crate::io_util::write_atomic;
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -3,9 +3,9 @@
 //! (`shared/fixtures/ply/README.md`). It has no SH beyond the DC colour and quantises colour,
 //! opacity and rotation to 8 bits.
 
+use crate::atomic_write::write_atomic;
 use crate::error::{Result, SplatError};
 use crate::gaussians::{sigmoid, Gaussians};
-use crate::io_util::write_atomic;
 use std::path::Path;
 
 /// SH DC basis constant.

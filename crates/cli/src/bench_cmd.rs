@@ -1,4 +1,4 @@
-//! `nemosplat bench render`: forward and forward+backward timings of the CPU rasterizer on random
+//! `nemosplat bench render` (speed; `benchmark_cmd` is quality against baselines): forward and forward+backward timings of the CPU rasterizer on random
 //! scenes, with medians, throughput and peak memory, printed as a Markdown table.
 //!
 //! The scene: N Gaussians uniformly inside the view frustum at depth 2 to 10, angular size
@@ -21,7 +21,7 @@ pub enum BenchCommand {
     /// Write the benchmark scene (and a camera for it) so other tools can render the same input.
     Scene(BenchSceneArgs),
     /// The geometry estimator (random weights): time per frame and memory.
-    Model(crate::bench_model::BenchModelArgs),
+    Model(crate::bench_model_cmd::BenchModelArgs),
     /// The guided-filter mask refinement of `reconstruct`, per frame.
     Refine(BenchRefineArgs),
 }
@@ -141,7 +141,7 @@ fn write_scene(a: &BenchSceneArgs) -> Result<()> {
             near: c.near as f64,
             far: c.far as f64,
         };
-        nemosplat_splat::io_util::write_atomic(p, &serde_json::to_vec_pretty(&file)?)?;
+        nemosplat_splat::atomic_write::write_atomic(p, &serde_json::to_vec_pretty(&file)?)?;
     }
     println!("wrote {} Gaussians to {}", a.n, a.out.display());
     Ok(())
@@ -169,7 +169,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     let a = match cmd {
         BenchCommand::Render(a) => a,
         BenchCommand::Scene(s) => return write_scene(s),
-        BenchCommand::Model(m) => return crate::bench_model::run(m),
+        BenchCommand::Model(m) => return crate::bench_model_cmd::run(m),
         BenchCommand::Refine(r) => return bench_refine(r),
     };
     let threads = rayon::current_num_threads();
@@ -229,7 +229,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     }
     if let Some(p) = &a.json {
         let s = serde_json::to_vec_pretty(&rows)?;
-        nemosplat_splat::io_util::write_atomic(p, &s)?;
+        nemosplat_splat::atomic_write::write_atomic(p, &s)?;
     }
     Ok(())
 }
