@@ -58,7 +58,11 @@ fn case(seed: u64) -> Case {
     }
 }
 
-fn loss_of(c: &Case, wts: &ObjectiveWeights) -> f64 {
+/// The objective of a case, with its gradients.
+fn evaluate(
+    c: &Case,
+    wts: &ObjectiveWeights,
+) -> nemosplat_pipeline::refinement::objective::FrameLoss<f64> {
     let r = Rendered {
         width: c.w,
         height: c.h,
@@ -71,7 +75,11 @@ fn loss_of(c: &Case, wts: &ObjectiveWeights) -> f64 {
         beta_b: &c.bb,
         b_inf: c.b,
     };
-    frame_loss(&r, &m, &c.target, &c.prior, wts).loss
+    frame_loss(&r, &m, &c.target, &c.prior, wts)
+}
+
+fn loss_of(c: &Case, wts: &ObjectiveWeights) -> f64 {
+    evaluate(c, wts).loss
 }
 
 /// Central differences of `loss_of` along each entry of one input, against the analytic
@@ -131,19 +139,7 @@ fn objective_gradients_match_finite_differences_in_f64() {
             depth: 0.0,
         },
     ] {
-        let r = Rendered {
-            width: c.w,
-            height: c.h,
-            rgb: &c.rgb,
-            alpha: &c.alpha,
-            depth_expected: &c.depth,
-        };
-        let m = MediumView {
-            beta_d: &c.bd,
-            beta_b: &c.bb,
-            b_inf: c.b,
-        };
-        let fl = frame_loss(&r, &m, &c.target, &c.prior, &wts);
+        let fl = evaluate(&c, &wts);
         check("rgb", &c, &wts, |c| &mut c.rgb, &fl.d_rgb);
         check("alpha", &c, &wts, |c| &mut c.alpha, &fl.d_alpha);
         check("depth", &c, &wts, |c| &mut c.depth, &fl.d_depth_expected);
