@@ -1237,10 +1237,6 @@ pub fn fuse_evidence(p_net: f32, p_ev: f32) -> f32 {
     1.0 / (1.0 + (-l).exp())
 }
 
-fn params_camera(p: &SceneParams, i: usize, w: usize, h: usize) -> Camera<f32> {
-    p.camera(i, w, h)
-}
-
 /// Writes the refined parameters back into the reconstruction: Gaussians, cameras, media, and
 /// per frame the maps the refined scene gives (depth, water from its coverage, the fused
 /// dynamic probability, the recording restored with the refined water).
@@ -1260,7 +1256,7 @@ fn write_back(
         let cams: Vec<Camera<f32>> = fitted.iter().map(|&i| params.camera(i, w, h)).collect();
         widen_for_input_size(&mut params.static_g, &cams, s);
         for (i, d) in params.dynamic.iter_mut().enumerate() {
-            let own = [params_camera(&pp.params, i, w, h)];
+            let own = [pp.params.camera(i, w, h)];
             widen_for_input_size(d, &own, s);
         }
     }

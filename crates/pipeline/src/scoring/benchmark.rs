@@ -95,6 +95,65 @@ fn absrel(pred: &[f32], gt: &[f32], valid: &[bool]) -> (f64, usize) {
     (sum, n)
 }
 
+/// Novel views between frames (`heldout/`): PSNR, SSIM and LPIPS of the prediction and of the
+/// nearest input frame copied, means over the views.
+fn novel_views(
+    pred: &Sequence,
+    gt: &Sequence,
+    lpips: &Lpips,
+    name: &str,
+) -> Result<(Pair, Pair, Pair)> {
+    let n = gt.len();
+    let (w, h) = (gt.meta.width, gt.meta.height);
+    let gh = gt
+        .heldout()?
+        .ok_or_else(|| invalid(format!("{name}: ground truth without heldout/")))?;
+    let ph = pred.heldout()?.ok_or_else(|| {
+        invalid(format!(
+            "{name}: prediction without heldout/ (reconstruct with --novel-stamps-from GT)"
+        ))
+    })?;
+    if ph.len() != gh.len() {
+        return Err(invalid(format!(
+            "{name}: {} predicted novel views for {} held-out views",
+            ph.len(),
+            gh.len()
+        )));
+    }
+    let (mut p_m, mut p_b, mut s_m, mut s_b, mut l_m, mut l_b) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..gh.len() {
+        let g = gh.rgb(Layer::Images, i)?.data;
+        let p = ph.rgb(Layer::Images, i)?.data;
+        let t = gh.meta.frames[i].stamp;
+        let near = (0..n)
+            .min_by(|&a, &b| {
+                (gt.meta.frames[a].stamp - t)
+                    .abs()
+                    .total_cmp(&(gt.meta.frames[b].stamp - t).abs())
+            })
+            .unwrap_or(0);
+        let copy = gt.rgb(Layer::Images, near)?.data;
+        let (g64, p64, c64) = (f64v(&g), f64v(&p), f64v(&copy));
+        p_m += psnr(&p64, &g64)?;
+        p_b += psnr(&c64, &g64)?;
+        s_m += ssim_3dgs(&p64, &g64, w, h)?;
+        s_b += ssim_3dgs(&c64, &g64, w, h)?;
+        l_m += lpips.distance(&p, &g, w, h)?;
+        l_b += lpips.distance(&copy, &g, w, h)?;
+    }
+    let k = gh.len().max(1) as f64;
+    let pair = |model: f64, baseline: f64, higher_is_better| Pair {
+        model: model / k,
+        baseline: baseline / k,
+        higher_is_better,
+    };
+    Ok((
+        pair(p_m, p_b, true),
+        pair(s_m, s_b, true),
+        pair(l_m, l_b, false),
+    ))
+}
+
 fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Result<SequenceBench> {
     let n = gt.len();
     if pred.len() != n {
@@ -179,44 +238,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
     // The IoU of two empty masks is 1 (nothing to find, nothing found), of "none" otherwise 0.
     let iou = crate::scoring::calibration::iou((inter as u64, union as u64));
     let base_iou = if union == 0 { 1.0 } else { 0.0 };
-    // Novel views between frames.
-    let gh = gt
-        .heldout()?
-        .ok_or_else(|| invalid(format!("{name}: ground truth without heldout/")))?;
-    let ph = pred.heldout()?.ok_or_else(|| {
-        invalid(format!(
-            "{name}: prediction without heldout/ (reconstruct with --novel-stamps-from GT)"
-        ))
-    })?;
-    if ph.len() != gh.len() {
-        return Err(invalid(format!(
-            "{name}: {} predicted novel views for {} held-out views",
-            ph.len(),
-            gh.len()
-        )));
-    }
-    let (mut p_m, mut p_b, mut s_m, mut s_b, mut l_m, mut l_b) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for i in 0..gh.len() {
-        let g = gh.rgb(Layer::Images, i)?.data;
-        let p = ph.rgb(Layer::Images, i)?.data;
-        let t = gh.meta.frames[i].stamp;
-        let near = (0..n)
-            .min_by(|&a, &b| {
-                (gt.meta.frames[a].stamp - t)
-                    .abs()
-                    .total_cmp(&(gt.meta.frames[b].stamp - t).abs())
-            })
-            .unwrap_or(0);
-        let copy = gt.rgb(Layer::Images, near)?.data;
-        let (g64, p64, c64) = (f64v(&g), f64v(&p), f64v(&copy));
-        p_m += psnr(&p64, &g64)?;
-        p_b += psnr(&c64, &g64)?;
-        s_m += ssim_3dgs(&p64, &g64, w, h)?;
-        s_b += ssim_3dgs(&c64, &g64, w, h)?;
-        l_m += lpips.distance(&p, &g, w, h)?;
-        l_b += lpips.distance(&copy, &g, w, h)?;
-    }
-    let k = gh.len().max(1) as f64;
+    let (novel_psnr, novel_ssim, novel_lpips) = novel_views(pred, gt, lpips, name)?;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     Ok(SequenceBench {
         name: name.to_string(),
@@ -235,21 +257,9 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             baseline: base_iou,
             higher_is_better: true,
         },
-        novel_psnr: Pair {
-            model: p_m / k,
-            baseline: p_b / k,
-            higher_is_better: true,
-        },
-        novel_ssim: Pair {
-            model: s_m / k,
-            baseline: s_b / k,
-            higher_is_better: true,
-        },
-        novel_lpips: Pair {
-            model: l_m / k,
-            baseline: l_b / k,
-            higher_is_better: false,
-        },
+        novel_psnr,
+        novel_ssim,
+        novel_lpips,
         restored_psnr: Pair {
             model: mean(&r_m),
             baseline: mean(&j_b),
