@@ -129,18 +129,7 @@ fn write_scene(a: &BenchSceneArgs) -> Result<()> {
         nemosplat_splat::ply::PlyFormat::BinaryLittleEndian,
     )?;
     if let Some(p) = &a.camera {
-        let c = nemosplat_splat::bench::camera(w, h);
-        let file = nemosplat_splat::CameraFile {
-            width: w,
-            height: h,
-            fx: c.fx as f64,
-            fy: c.fy as f64,
-            cx: c.cx as f64,
-            cy: c.cy as f64,
-            cam_from_world: nemosplat_splat::real::cast4(&c.cam_from_world),
-            near: c.near as f64,
-            far: c.far as f64,
-        };
+        let file = nemosplat_splat::bench::camera(w, h).cast::<f64>();
         nemosplat_splat::atomic_write::write_atomic(p, &serde_json::to_vec_pretty(&file)?)?;
     }
     println!("wrote {} Gaussians to {}", a.n, a.out.display());

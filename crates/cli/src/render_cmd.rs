@@ -5,7 +5,7 @@ use clap::Args;
 use nemosplat_splat::atomic_write::write_atomic;
 use nemosplat_splat::ply::read_ply;
 use nemosplat_splat::splat_format::read_splat;
-use nemosplat_splat::{render, CameraFile, Gaussians, RasterizeMode, Render, RenderSettings};
+use nemosplat_splat::{render, Camera, Gaussians, RasterizeMode, Render, RenderSettings};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `nemosplat render`.
@@ -118,7 +118,7 @@ pub fn raw_safetensors(r: &Render<f32>) -> Result<Vec<u8>> {
 pub fn run(a: &RenderArgs) -> Result<()> {
     // Everything is read and checked before any output is touched.
     let g = read_scene(&a.scene)?;
-    let cam = CameraFile::read(&a.camera)?.to_camera::<f32>();
+    let cam = Camera::<f64>::read(&a.camera)?.cast::<f32>();
     if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
         bail!("--depth-scale must be a positive number");
     }

@@ -147,9 +147,9 @@ fn render_of_a_ply_written_by_plyfile_equals_the_library_on_its_decoded_arrays()
             "{name}: {}",
             String::from_utf8_lossy(&st.stderr)
         );
-        let cam = nemosplat_splat::CameraFile::read(&cam_path)
+        let cam = nemosplat_splat::Camera::<f64>::read(&cam_path)
             .unwrap()
-            .to_camera::<f32>();
+            .cast::<f32>();
         let want = render(&g, &cam, &Default::default()).unwrap();
         assert!(
             want.num_visible() > 20,

@@ -93,21 +93,8 @@ pub const DEPTH_DIR: &str = "depth";
 /// `b_inf` `[3]`).
 pub const MEDIUM_DIR: &str = "medium";
 
-/// Pinhole intrinsics in pixels (pixel centres at `+0.5`).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-}
-
-impl Intrinsics {
-    /// `[fx, fy, cx, cy]`.
-    pub fn to_array(self) -> [f64; 4] {
-        [self.fx, self.fy, self.cx, self.cy]
-    }
-}
+/// Pinhole intrinsics (the camera crate's one type, re-exported for the dataset's readers).
+pub use nemosplat_splat::Intrinsics;
 
 /// How depth is stored.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -498,19 +485,12 @@ impl Sequence {
         let poses = self.poses.as_ref().ok_or_else(|| {
             DataError::format(&self.root, "the sequence has no poses (poses/tum.txt)")
         })?;
-        let k = self.intrinsics(i);
-        let file = nemosplat_splat::CameraFile {
-            width: self.meta.width,
-            height: self.meta.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            cam_from_world: poses[i],
-            near: 0.01,
-            far: 1e10,
-        };
-        Ok(file.to_camera())
+        Ok(nemosplat_splat::Camera::from_parts(
+            self.meta.width,
+            self.meta.height,
+            self.intrinsics(i).to_array(),
+            poses[i],
+        ))
     }
 
     /// The nested held-out sequence, when there is one.

@@ -10,11 +10,11 @@
 //!   distortion parameters are kept but not applied).
 
 use crate::error::{DataError, Result};
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+use nemosplat_splat::quat;
 use std::path::Path;
 
 /// Row-major 4x4 matrix.
-pub type Mat4 = [[f64; 4]; 4];
+pub type Mat4 = nemosplat_splat::Mat4<f64>;
 
 /// The 4x4 identity.
 pub fn identity() -> Mat4 {
@@ -50,14 +50,8 @@ pub fn mul(a: &Mat4, b: &Mat4) -> Mat4 {
 
 /// Unit quaternion `(w, x, y, z)` with `w >= 0` of the rotation block of `m`.
 pub fn quat_wxyz_of(m: &Mat4) -> [f64; 4] {
-    let r = Matrix3::from_fn(|i, j| m[i][j]);
-    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
-    if w < 0.0 {
-        [-w, -x, -y, -z]
-    } else {
-        [w, x, y, z]
-    }
+    let r: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[i][j]));
+    quat::wxyz_from_rotmat(&r)
 }
 
 /// The rigid transform of the (normalised) quaternion `q` and translation `t`.
@@ -68,15 +62,10 @@ pub fn rigid_from_quat(q_wxyz: [f64; 4], t: [f64; 3]) -> Result<Mat4> {
             "quaternion {q_wxyz:?} has no direction"
         )));
     }
-    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3],
-    ));
-    let r = q.to_rotation_matrix();
+    let r = quat::rotmat_from_unit_wxyz(quat::normalize(q_wxyz).0);
     let mut m = identity();
     for i in 0..3 {
-        for j in 0..3 {
-            m[i][j] = r[(i, j)];
-        }
+        m[i][..3].copy_from_slice(&r[i]);
         m[i][3] = t[i];
     }
     Ok(m)

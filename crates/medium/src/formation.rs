@@ -3,6 +3,7 @@
 
 use crate::{MediumError, Result};
 use candle_core::{DType, Tensor};
+use nemosplat_splat::ShapeError;
 
 /// Default lower clamp of the direct transmission `exp(-beta_D D)` in restoration. Below it the
 /// direct signal is under 5 % of the scene radiance and dividing by it amplifies sensor noise and
@@ -47,11 +48,11 @@ impl Medium {
         let n3 = 3 * self.width * self.height;
         for (what, v) in [("beta_d", &self.beta_d), ("beta_b", &self.beta_b)] {
             if v.len() != n3 {
-                return Err(MediumError::Shape {
+                return Err(MediumError::from(ShapeError::new(
                     what,
-                    expected: format!("[{}, {}, 3] = {n3} values", self.height, self.width),
-                    got: format!("{} values", v.len()),
-                });
+                    format!("[{}, {}, 3] = {n3} values", self.height, self.width),
+                    format!("{} values", v.len()),
+                )));
             }
             if let Some(i) = v.iter().position(|x| !(x.is_finite() && *x >= 0.0)) {
                 return Err(MediumError::Invalid(format!(
@@ -68,14 +69,7 @@ impl Medium {
 }
 
 fn check_len(what: &'static str, v: &[f32], n: usize) -> Result<()> {
-    if v.len() != n {
-        return Err(MediumError::Shape {
-            what,
-            expected: format!("{n} values"),
-            got: format!("{} values", v.len()),
-        });
-    }
-    Ok(())
+    Ok(ShapeError::check_len(what, v.len(), n)?)
 }
 
 /// Plain-Rust formation: degrades the clean image `j` (`[H, W, 3]`) seen at `depth` (`[H, W]`).
@@ -142,22 +136,22 @@ fn depth3(depth: &Tensor, like: &Tensor) -> Result<Tensor> {
     };
     let want: Vec<usize> = like.dims()[..like.rank() - 1].to_vec();
     if d.dims()[..d.rank() - 1] != want[..] || d.dims()[d.rank() - 1] != 1 {
-        return Err(MediumError::Shape {
-            what: "depth",
-            expected: format!("{want:?} (or with a trailing 1)"),
-            got: format!("{:?}", depth.dims()),
-        });
+        return Err(MediumError::from(ShapeError::new(
+            "depth",
+            format!("{want:?} (or with a trailing 1)"),
+            format!("{:?}", depth.dims()),
+        )));
     }
     Ok(d)
 }
 
 fn check_same(what: &'static str, t: &Tensor, like: &Tensor) -> Result<()> {
     if t.dims() != like.dims() {
-        return Err(MediumError::Shape {
+        return Err(MediumError::from(ShapeError::new(
             what,
-            expected: format!("{:?}", like.dims()),
-            got: format!("{:?}", t.dims()),
-        });
+            format!("{:?}", like.dims()),
+            format!("{:?}", t.dims()),
+        )));
     }
     Ok(())
 }
@@ -169,11 +163,11 @@ fn b_inf_b(b_inf: &Tensor, like: &Tensor) -> Result<Tensor> {
         1 => b_inf.clone(),
         k if k + 2 == r => b_inf.unsqueeze(k - 1)?.unsqueeze(k - 1)?,
         _ => {
-            return Err(MediumError::Shape {
-                what: "b_inf",
-                expected: "[3] or [B, 3]".into(),
-                got: format!("{:?}", b_inf.dims()),
-            })
+            return Err(MediumError::from(ShapeError::new(
+                "b_inf",
+                "[3] or [B, 3]",
+                format!("{:?}", b_inf.dims()),
+            )))
         }
     };
     Ok(b)

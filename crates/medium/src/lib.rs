@@ -32,12 +32,8 @@ pub use losses::{far_water_mask, l_binf, l_j, l_jerlov, l_tv, MediumLossWeights}
 /// Errors of the medium model: shapes that do not fit together, or candle errors.
 #[derive(Debug, thiserror::Error)]
 pub enum MediumError {
-    #[error("shape mismatch in `{what}`: expected {expected}, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: String,
-        got: String,
-    },
+    #[error(transparent)]
+    Shape(#[from] nemosplat_splat::ShapeError),
     #[error("invalid parameter: {0}")]
     Invalid(String),
     #[error(transparent)]

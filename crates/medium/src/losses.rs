@@ -8,6 +8,7 @@
 use crate::formation::restore_tensor;
 use crate::{MediumError, Result};
 use candle_core::{DType, Tensor, D};
+use nemosplat_splat::ShapeError;
 
 /// Default weights of the water terms (`lambda_water * (lambda_Binf L_Binf + lambda_J L_J +
 /// lambda_Jerlov L_Jerlov + lambda_TV L_TV)`); the paper gives none, these balance the terms at
@@ -39,11 +40,11 @@ impl Default for MediumLossWeights {
 pub fn far_water_mask(water: &[f32], depth: Option<&[f32]>, quantile: f32) -> Result<Vec<f32>> {
     if let Some(d) = depth {
         if d.len() != water.len() {
-            return Err(MediumError::Shape {
-                what: "depth",
-                expected: format!("{} values", water.len()),
-                got: format!("{} values", d.len()),
-            });
+            return Err(MediumError::from(ShapeError::new(
+                "depth",
+                format!("{} values", water.len()),
+                format!("{} values", d.len()),
+            )));
         }
     }
     let is_water: Vec<bool> = water.iter().map(|&w| w >= 0.5).collect();
@@ -111,11 +112,11 @@ pub fn l_jerlov(beta_d: &Tensor) -> Result<Tensor> {
 pub fn l_tv(beta: &Tensor) -> Result<Tensor> {
     let r = beta.rank();
     if r < 3 {
-        return Err(MediumError::Shape {
-            what: "beta",
-            expected: "[.., H, W, C]".into(),
-            got: format!("{:?}", beta.dims()),
-        });
+        return Err(MediumError::from(ShapeError::new(
+            "beta",
+            "[.., H, W, C]",
+            format!("{:?}", beta.dims()),
+        )));
     }
     let (h, w) = (beta.dim(r - 3)?, beta.dim(r - 2)?);
     let mut total = beta.sum_all()?.zeros_like()?;

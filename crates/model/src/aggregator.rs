@@ -17,6 +17,7 @@ use crate::ops::block_causal_mask;
 use crate::tokenizer::Tokenizer;
 use crate::{ModelError, Result};
 use candle_core::Tensor;
+use nemosplat_splat::ShapeError;
 
 /// Which earlier frames the streaming aggregator and camera head keep.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -188,11 +189,11 @@ impl Aggregator {
     /// `[1, 1, 5 + P, 2C]` and appends it to the cache.
     pub fn stream_step(&self, image: &Tensor, st: &mut AggregatorStream) -> Result<Vec<Tensor>> {
         if image.dim(0)? != 1 {
-            return Err(ModelError::Shape {
-                what: "streamed image",
-                expected: "[1, 3, H, W]".into(),
-                got: format!("{:?}", image.dims()),
-            });
+            return Err(ModelError::from(ShapeError::new(
+                "streamed image",
+                "[1, 3, H, W]",
+                format!("{:?}", image.dims()),
+            )));
         }
         let (h, w) = self.grid(image)?;
         let slot = if st.frames_seen == 0 { 0 } else { 1 };

@@ -10,12 +10,8 @@ pub enum ModelError {
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
     /// An input tensor has the wrong rank or size.
-    #[error("input `{what}`: expected {expected}, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: String,
-        got: String,
-    },
+    #[error(transparent)]
+    Shape(#[from] nemosplat_splat::ShapeError),
     /// Anything else that is invalid (configuration, arguments).
     #[error("{0}")]
     Invalid(String),

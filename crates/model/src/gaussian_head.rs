@@ -9,6 +9,7 @@ use crate::checkpoint::Vb;
 use crate::dpt::{DptHead, DptSpec};
 use crate::{ModelError, Result};
 use candle_core::Tensor;
+use nemosplat_splat::ShapeError;
 use serde::{Deserialize, Serialize};
 
 /// Sizes of the head.
@@ -72,11 +73,11 @@ impl GaussianHead {
     pub fn forward(&self, tokens: &[Tensor], images: &Tensor, start: usize) -> Result<Tensor> {
         let (b, s, ch, hh, ww) = images.dims5()?;
         if ch != 3 {
-            return Err(ModelError::Shape {
-                what: "images",
-                expected: "[B, S, 3, H, W]".into(),
-                got: format!("{:?}", images.dims()),
-            });
+            return Err(ModelError::from(ShapeError::new(
+                "images",
+                "[B, S, 3, H, W]",
+                format!("{:?}", images.dims()),
+            )));
         }
         let feats = self.dpt.features(tokens, start, hh, ww)?;
         let flat = images.reshape((b * s, 3, hh, ww))?;

@@ -8,6 +8,7 @@ use crate::config::GeometryConfig;
 use crate::dpt::DptHead;
 use crate::{ModelError, Result};
 use candle_core::{DType, Device, Tensor};
+use nemosplat_splat::ShapeError;
 use std::path::Path;
 
 /// Checkpoint prefixes present in StreamVGGT checkpoints that this network does not use.
@@ -92,11 +93,11 @@ impl GeometryNet {
             || !dims[4].is_multiple_of(p)
             || dims[1] == 0
         {
-            return Err(ModelError::Shape {
-                what: "images",
-                expected: format!("[B, S >= 1, 3, H, W] with H, W multiples of {p}"),
-                got: format!("{dims:?}"),
-            });
+            return Err(ModelError::from(ShapeError::new(
+                "images",
+                format!("[B, S >= 1, 3, H, W] with H, W multiples of {p}"),
+                format!("{dims:?}"),
+            )));
         }
         Ok((dims[3], dims[4]))
     }

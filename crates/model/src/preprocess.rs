@@ -11,6 +11,7 @@
 use crate::interp::{bicubic_antialias, matrix, resize};
 use crate::{ModelError, Result};
 use candle_core::{DType, Device, Tensor};
+use nemosplat_splat::ShapeError;
 
 /// How original pixels relate to model-input pixels.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -72,14 +73,14 @@ pub fn preprocess(
         .enumerate()
         .find(|(_, f)| f.len() != 3 * height * width)
     {
-        return Err(ModelError::Shape {
-            what: "frame",
-            expected: format!(
+        return Err(ModelError::from(ShapeError::new(
+            "frame",
+            format!(
                 "{height}x{width}x3 = {} values (frame 0's size)",
                 3 * height * width
             ),
-            got: format!("{} values in frame {i}", f.len()),
-        });
+            format!("{} values in frame {i}", f.len()),
+        )));
     }
     let (h_res, h_out, crop) = input_size(height, width, target, patch);
     let ry = matrix(

@@ -12,6 +12,7 @@ use crate::interp;
 use crate::ops::LayerNorm;
 use crate::{ModelError, Result};
 use candle_core::{Tensor, D};
+use nemosplat_splat::ShapeError;
 
 /// ImageNet mean and standard deviation (RGB).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -107,11 +108,11 @@ impl Tokenizer {
         let (n, ch, hh, ww) = x.dims4()?;
         let p = self.patch;
         if ch != 3 || !hh.is_multiple_of(p) || !ww.is_multiple_of(p) || hh == 0 || ww == 0 {
-            return Err(ModelError::Shape {
-                what: "images",
-                expected: format!("[N, 3, H, W] with H and W multiples of {p}"),
-                got: format!("{:?}", x.dims()),
-            });
+            return Err(ModelError::from(ShapeError::new(
+                "images",
+                format!("[N, 3, H, W] with H and W multiples of {p}"),
+                format!("{:?}", x.dims()),
+            )));
         }
         let (h, w) = (hh / p, ww / p);
         let c = self.cls_token.dim(2)?;

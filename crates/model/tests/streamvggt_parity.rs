@@ -160,8 +160,8 @@ fn batch_cases_match_stage_by_stage_and_end_to_end() {
         let (mut ext, mut intr) = (Vec::new(), Vec::new());
         for e in &enc[0] {
             let d = decode(&e[..9].try_into().unwrap(), hh, ww);
-            ext.extend(d.cam_from_world.iter().flatten().map(|&v| v as f32));
-            let k = d.intrinsics;
+            ext.extend(d.cam_from_world_3x4().iter().flatten().map(|&v| v as f32));
+            let k = d.k();
             intr.extend([k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0].map(|v| v as f32));
         }
         let dev = candle_core::Device::Cpu;

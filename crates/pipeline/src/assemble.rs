@@ -117,12 +117,12 @@ impl SceneAssembler {
         } else {
             GaussianSet::activate(&self.pts, &self.feats, self.sh_degree, 0.0)?
         };
-        Ok(Scene4D {
+        Ok(Scene4D::new(
             static_set,
-            dynamic: self.dynamic,
-            frames: self.frames,
+            self.dynamic,
+            self.frames,
             water_depth,
-            composite: Composite::Threshold,
-        })
+            Composite::Threshold,
+        ))
     }
 }

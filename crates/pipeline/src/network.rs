@@ -182,13 +182,10 @@ impl FrameCamera {
             }
         }
         let cam = decode(&enc, h, w);
-        let k0 = info.intrinsics_in_original(cam.intrinsics);
-        let mut m4 = [[0.0f64; 4]; 4];
-        m4[..3].copy_from_slice(&cam.cam_from_world);
-        m4[3][3] = 1.0;
+        let k0 = info.intrinsics_in_original(cam.k());
         FrameCamera {
-            cam_from_world: m4,
-            k_net: cam.intrinsics.map(|v| v as f32),
+            cam_from_world: cam.cam_from_world,
+            k_net: cam.k().map(|v| v as f32),
             k_frame: Intrinsics {
                 fx: k0[0],
                 fy: k0[1],

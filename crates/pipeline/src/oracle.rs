@@ -238,8 +238,6 @@ struct OracleFrame {
     /// restored channel is biased.
     weight: Vec<f32>,
     camera: nemosplat_splat::Camera<f32>,
-    pose: [[f32; 4]; 3],
-    k: [f32; 4],
 }
 
 fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
@@ -273,8 +271,6 @@ fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
         })
         .collect();
     let camera = gt.camera(i)?;
-    let k = gt.intrinsics(i);
-    let pose = camera.cam_from_world;
     Ok(OracleFrame {
         j: restore(&obs.data, &depth, &medium, DEFAULT_T_MIN)?,
         obs: obs.data,
@@ -285,8 +281,6 @@ fn load_frame(gt: &Sequence, i: usize) -> Result<OracleFrame> {
         medium,
         surface,
         weight,
-        pose: [pose[0], pose[1], pose[2]],
-        k: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
         camera,
     })
 }
@@ -306,7 +300,14 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
             .map(|k| f64::from(fi.weight[k]) * f64::from(fi.j[k]))
             .collect();
         let mut wsum: Vec<f64> = fi.weight.iter().map(|&x| f64::from(x)).collect();
-        let pts = unproject(&fi.depth, w, h, fi.k, &fi.pose, PixelCentre::Centre)?;
+        let pts = unproject(
+            &fi.depth,
+            w,
+            h,
+            fi.camera.k(),
+            &fi.camera.cam_from_world_3x4(),
+            PixelCentre::Centre,
+        )?;
         for (jdx, fj) in frames
             .iter()
             .enumerate()
@@ -316,7 +317,7 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
             if jdx == i {
                 continue;
             }
-            let r = &fj.pose;
+            let (r, k) = (fj.camera.cam_from_world_3x4(), fj.camera.k());
             for p in 0..w * h {
                 if !fi.surface[p] {
                     continue;
@@ -327,8 +328,8 @@ fn consensus(frames: &[OracleFrame], w: usize, h: usize, window: usize) -> Resul
                 if c[2] <= 1e-3 {
                     continue;
                 }
-                let u = fj.k[0] * c[0] / c[2] + fj.k[2];
-                let v = fj.k[1] * c[1] / c[2] + fj.k[3];
+                let u = k[0] * c[0] / c[2] + k[2];
+                let v = k[1] * c[1] / c[2] + k[3];
                 if !(u >= 0.0 && v >= 0.0 && u < w as f32 && v < h as f32) {
                     continue;
                 }
@@ -397,10 +398,9 @@ pub fn build(
             soft,
             medium,
             camera,
-            pose: pose3,
-            k: kf,
             ..
         } = fr;
+        let (pose3, kf) = (camera.cam_from_world_3x4(), camera.k());
         // Restoration above used the true depth; the Gaussians of silhouette pixels move to
         // the foreground surface.
         observed.push(obs);

@@ -431,11 +431,11 @@ fn write_scene_plys(sd: &Path, scene: &Scene4D) -> Result<()> {
             .map_err(nemosplat_scene::SceneError::from)?;
         Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
     };
-    ply(&sd.join("static.ply"), &scene.static_set.to_splat())?;
-    let mut all = scene.static_set.clone();
+    ply(&sd.join("static.ply"), scene.static_splat())?;
+    let mut all = scene.static_set().clone();
     let n_frames = scene.dynamic.len().max(1) as f32;
-    let mut t_center = vec![0.5f32; scene.static_set.len()];
-    let mut t_scale = vec![1e6f32; scene.static_set.len()];
+    let mut t_center = vec![0.5f32; scene.static_set().len()];
+    let mut t_scale = vec![1e6f32; scene.static_set().len()];
     for (i, d) in scene.dynamic.iter().enumerate() {
         ply(
             &sd.join("dynamic").join(format!("{}.ply", frame_name(i))),
@@ -690,19 +690,7 @@ pub fn write(
 /// linear interpolation (both `cam_from_world`).
 pub fn interpolate_pose(a: &Mat4, b: &Mat4, t: f64) -> Mat4 {
     use nemosplat_data::poses::{invert_rigid, quat_wxyz_of, rigid_from_quat};
-    let (qa, mut qb) = (quat_wxyz_of(a), quat_wxyz_of(b));
-    let mut d: f64 = qa.iter().zip(&qb).map(|(x, y)| x * y).sum();
-    if d < 0.0 {
-        qb = qb.map(|v| -v);
-        d = -d;
-    }
-    let q = if d > 0.9995 {
-        [0, 1, 2, 3].map(|i| qa[i] + t * (qb[i] - qa[i]))
-    } else {
-        let th = d.acos();
-        let (sa, sb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
-        [0, 1, 2, 3].map(|i| sa * qa[i] + sb * qb[i])
-    };
+    let q = nemosplat_splat::quat::slerp(quat_wxyz_of(a), quat_wxyz_of(b), t);
     // Camera centres (the translation of world_from_cam), interpolated linearly.
     let (ca, cb) = (invert_rigid(a), invert_rigid(b));
     let c = [0, 1, 2].map(|i| ca[i][3] + t * (cb[i][3] - ca[i][3]));
@@ -737,21 +725,15 @@ pub fn novel_views_at(rec: &Reconstruction, stamps: &[f64]) -> Vec<NovelView> {
                 0.0
             };
             let m = interpolate_pose(&a.cam_from_world, &b.cam_from_world, t);
-            let file = nemosplat_splat::CameraFile {
-                width: rec.width,
-                height: rec.height,
-                fx: a.intrinsics.fx,
-                fy: a.intrinsics.fy,
-                cx: a.intrinsics.cx,
-                cy: a.intrinsics.cy,
-                cam_from_world: m,
-                near: 0.01,
-                far: 1e10,
-            };
             NovelView {
                 name: frame_name(i),
                 stamp: s,
-                camera: file.to_camera(),
+                camera: nemosplat_splat::Camera::from_parts(
+                    rec.width,
+                    rec.height,
+                    a.intrinsics.to_array(),
+                    m,
+                ),
             }
         })
         .collect()

@@ -522,13 +522,14 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
         f.b_inf = m.medium.b_inf;
         f.maps = nemosplat_pipeline::outputs::MapsStore::Memory(Box::new(m));
     }
-    let s = &mut rec.scene.static_set;
+    let mut s = rec.scene.static_set().clone();
     for v in s.harmonics.iter_mut() {
         *v += rng.gen_range(-0.15..0.15);
     }
     for v in s.means.iter_mut() {
         *v += rng.gen_range(-0.004..0.004);
     }
+    rec.scene.set_static(s);
     let before = observed_psnr(&rec, &recorded);
     let err_before: Vec<(f64, f64)> = (1..6)
         .map(|i| {
@@ -610,11 +611,13 @@ fn held_out_pixels_change_only_their_own_pose_and_same_seed_same_bytes() {
     }
     let b = run(&changed);
     assert_eq!(
-        a.scene.static_set, again.scene.static_set,
+        a.scene.static_set(),
+        again.scene.static_set(),
         "same input and seed, other Gaussians"
     );
     assert_eq!(
-        a.scene.static_set, b.scene.static_set,
+        a.scene.static_set(),
+        b.scene.static_set(),
         "a held-out frame's pixels moved the static set"
     );
     for i in [0, 2, 4] {

@@ -295,9 +295,9 @@ pub fn fit_colours(
         )));
     }
     let settings = RenderSettings::<f32>::default();
-    let ns = scene.static_set.len();
+    let ns = scene.static_set().len();
     // The global colour vector: static set, then each frame's dynamic set.
-    let mut x = colours_of(&scene.static_set)?;
+    let mut x = colours_of(scene.static_set())?;
     let mut dyn_start = Vec::with_capacity(nf);
     for d in &scene.dynamic {
         dyn_start.push(x.len() / 3);
@@ -359,7 +359,7 @@ pub fn fit_colours(
             .filter_map(|i| {
                 targets[i]
                     .static_pixels
-                    .map(|m| system(&scene.static_set, i, &|g| g, Some(m)))
+                    .map(|m| system(scene.static_set(), i, &|g| g, Some(m)))
             })
             .collect::<Result<Vec<_>>>()?;
         // Without any static pixels there is nothing to fit first (and nothing to freeze).
@@ -374,12 +374,12 @@ pub fn fit_colours(
     if cfg.order == FitOrder::Combined && ns > 0 {
         for (i, tg) in targets.iter().enumerate() {
             if let Some(m) = tg.static_pixels {
-                systems.push(system(&scene.static_set, i, &|g| g, Some(m))?);
+                systems.push(system(scene.static_set(), i, &|g| g, Some(m))?);
             }
         }
     }
     for i in 0..nf {
-        let mut set = scene.static_set.clone();
+        let mut set = scene.static_set().clone();
         set.extend(&scene.dynamic[i])?;
         let start = dyn_start[i] as u32;
         let n_static = ns as u32;
@@ -399,7 +399,7 @@ pub fn fit_colours(
         rms_after = report.rms.last().copied().unwrap_or(f64::NAN),
         "colour fit: residual over the frames"
     );
-    set_colours(&mut scene.static_set, &x[..3 * ns]);
+    scene.update_static(|set| set_colours(set, &x[..3 * ns]));
     for (i, set) in scene.dynamic.iter_mut().enumerate() {
         let a = 3 * dyn_start[i];
         set_colours(set, &x[a..a + set.harmonics.len()]);

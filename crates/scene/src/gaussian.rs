@@ -11,7 +11,7 @@
 //! - SH: `(3, K)` channel-major times `1` for degree 0 and `0.1 * 0.25^l` for degree `l >= 1`.
 
 use crate::{check_len, Result, SceneError};
-use nemosplat_splat::Gaussians;
+use nemosplat_splat::{quat, Gaussians};
 
 /// Activated Gaussians, AnySplat layout.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -108,25 +108,10 @@ impl GaussianSet {
             .chunks_exact(4)
             .zip(self.scales.chunks_exact(3))
         {
-            let (i, j, k, r) = (q[0], q[1], q[2], q[3]);
+            let [i, j, k, r] = [q[0], q[1], q[2], q[3]];
+            // AnySplat's guard: 2 / (|q|^2 + 1e-8).
             let two_s = 2.0 / (i * i + j * j + k * k + r * r + 1e-8);
-            let m = [
-                [
-                    1.0 - two_s * (j * j + k * k),
-                    two_s * (i * j - k * r),
-                    two_s * (i * k + j * r),
-                ],
-                [
-                    two_s * (i * j + k * r),
-                    1.0 - two_s * (i * i + k * k),
-                    two_s * (j * k - i * r),
-                ],
-                [
-                    two_s * (i * k - j * r),
-                    two_s * (j * k + i * r),
-                    1.0 - two_s * (i * i + j * j),
-                ],
-            ];
+            let m = quat::rotmat_from_xyzw_with_s([i, j, k, r], two_s);
             for a in 0..3 {
                 for b in 0..3 {
                     out.push((0..3).map(|c| m[a][c] * s[c] * s[c] * m[b][c]).sum());
@@ -189,8 +174,8 @@ impl GaussianSet {
         s.scales = g.log_scales.iter().map(|&x| x.exp()).collect();
         for q in g.quats_wxyz.chunks_exact(4) {
             let n = (q.iter().map(|v| v * v).sum::<f32>()).sqrt().max(1e-12);
-            s.rotations_xyzw
-                .extend_from_slice(&[q[1] / n, q[2] / n, q[3] / n, q[0] / n]);
+            let q = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
+            s.rotations_xyzw.extend(quat::xyzw_from_wxyz(q));
         }
         s.harmonics = Vec::with_capacity(3 * k * g.len());
         for h in g.sh.chunks_exact(3 * k) {
@@ -211,7 +196,8 @@ impl GaussianSet {
         let mut g = Gaussians::empty(self.sh_degree);
         g.means = self.means.clone();
         for q in self.rotations_xyzw.chunks_exact(4) {
-            g.quats_wxyz.extend_from_slice(&[q[3], q[0], q[1], q[2]]);
+            g.quats_wxyz
+                .extend(quat::wxyz_from_xyzw([q[0], q[1], q[2], q[3]]));
         }
         g.log_scales = self.scales.iter().map(|s| s.max(1e-12).ln()).collect();
         g.opacity_logits = self

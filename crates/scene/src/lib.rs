@@ -9,6 +9,7 @@
 //!
 //! What it does not do: predict anything (that is `nemosplat-model`), or train.
 
+use nemosplat_splat::ShapeError;
 pub mod fit;
 pub mod gaussian;
 pub mod partition;
@@ -19,12 +20,8 @@ pub mod voxel;
 /// Errors of the scene crate.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    #[error("shape mismatch in `{what}`: expected {expected}, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: String,
-        got: String,
-    },
+    #[error(transparent)]
+    Shape(#[from] nemosplat_splat::ShapeError),
     #[error("{0}")]
     Invalid(String),
     #[error("rasterizer: {0}")]
@@ -39,12 +36,5 @@ pub enum SceneError {
 pub type Result<T> = std::result::Result<T, SceneError>;
 
 pub(crate) fn check_len(what: &'static str, got: usize, want: usize) -> Result<()> {
-    if got != want {
-        return Err(SceneError::Shape {
-            what,
-            expected: format!("{want} values"),
-            got: format!("{got} values"),
-        });
-    }
-    Ok(())
+    Ok(ShapeError::check_len(what, got, want)?)
 }

@@ -10,7 +10,7 @@
 use crate::gaussian::GaussianSet;
 use crate::{Result, SceneError};
 use nemosplat_medium::{form, Medium};
-use nemosplat_splat::{render, Camera, RenderSettings};
+use nemosplat_splat::{render, Camera, Gaussians, RenderSettings};
 
 /// One frame of the scene.
 #[derive(Clone, Debug)]
@@ -65,10 +65,14 @@ pub enum Composite {
     Coverage,
 }
 
-/// The scene.
+/// The scene. The static set is kept in both layouts, AnySplat's (`GaussianSet`, what fusion,
+/// the colour fit and the PLY writer use) and the rasterizer's (converted once when the set is
+/// set, not on every render); change it through [`Scene4D::set_static`] or
+/// [`Scene4D::update_static`], which keep the two in step.
 #[derive(Clone, Debug)]
 pub struct Scene4D {
-    pub static_set: GaussianSet,
+    static_set: GaussianSet,
+    static_splat: Gaussians<f32>,
     pub dynamic: Vec<GaussianSet>,
     pub frames: Vec<SceneFrame>,
     pub water_depth: f32,
@@ -76,6 +80,71 @@ pub struct Scene4D {
 }
 
 impl Scene4D {
+    pub fn new(
+        static_set: GaussianSet,
+        dynamic: Vec<GaussianSet>,
+        frames: Vec<SceneFrame>,
+        water_depth: f32,
+        composite: Composite,
+    ) -> Self {
+        Scene4D {
+            static_splat: static_set.to_splat(),
+            static_set,
+            dynamic,
+            frames,
+            water_depth,
+            composite,
+        }
+    }
+
+    /// The static set (AnySplat's layout).
+    pub fn static_set(&self) -> &GaussianSet {
+        &self.static_set
+    }
+
+    /// The static set in the rasterizer's layout.
+    pub fn static_splat(&self) -> &Gaussians<f32> {
+        &self.static_splat
+    }
+
+    /// Replaces the static set.
+    pub fn set_static(&mut self, set: GaussianSet) {
+        self.static_splat = set.to_splat();
+        self.static_set = set;
+    }
+
+    /// Changes the static set in place (then converts it once).
+    pub fn update_static<R>(&mut self, change: impl FnOnce(&mut GaussianSet) -> R) -> R {
+        let r = change(&mut self.static_set);
+        self.static_splat = self.static_set.to_splat();
+        r
+    }
+
+    /// The Gaussians `content` renders, in the rasterizer's layout.
+    pub fn splats(&self, content: Content) -> Result<std::borrow::Cow<'_, Gaussians<f32>>> {
+        let Content::WithDynamicOf(i) = content else {
+            return Ok(std::borrow::Cow::Borrowed(&self.static_splat));
+        };
+        let d = self.dynamic.get(i).ok_or_else(|| {
+            SceneError::Invalid(format!("no frame {i} ({} frames)", self.dynamic.len()))
+        })?;
+        if d.is_empty() {
+            return Ok(std::borrow::Cow::Borrowed(&self.static_splat));
+        }
+        if self.static_set.is_empty() {
+            return Ok(std::borrow::Cow::Owned(d.to_splat()));
+        }
+        if d.sh_degree != self.static_set.sh_degree {
+            return Err(SceneError::Invalid(format!(
+                "SH degree {} and {} cannot be merged",
+                self.static_set.sh_degree, d.sh_degree
+            )));
+        }
+        let mut g = self.static_splat.clone();
+        g.extend(&d.to_splat())?;
+        Ok(std::borrow::Cow::Owned(g))
+    }
+
     /// Renders `content` from `camera`; with water, `medium` is required.
     pub fn render(
         &self,
@@ -84,14 +153,7 @@ impl Scene4D {
         water: Water,
         medium: Option<&Medium>,
     ) -> Result<Rendered> {
-        let mut set = self.static_set.clone();
-        if let Content::WithDynamicOf(i) = content {
-            let d = self.dynamic.get(i).ok_or_else(|| {
-                SceneError::Invalid(format!("no frame {i} ({} frames)", self.dynamic.len()))
-            })?;
-            set.extend(d)?;
-        }
-        let r = render(&set.to_splat(), camera, &RenderSettings::default())?;
+        let r = render(&*self.splats(content)?, camera, &RenderSettings::default())?;
         let depth: Vec<f32> = r
             .depth_expected
             .iter()

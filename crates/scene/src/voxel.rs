@@ -6,6 +6,7 @@
 //! one, as the reference).
 
 use crate::{check_len, Result, SceneError};
+use nemosplat_splat::ShapeError;
 
 /// The result of [`voxelize`].
 #[derive(Clone, Debug, PartialEq)]
@@ -45,11 +46,11 @@ pub fn voxelize(points: &[f32], feats: &[f32], conf: &[f32], voxel_size: f32) ->
         return Err(SceneError::Invalid("no points to voxelize".into()));
     }
     if !feats.len().is_multiple_of(m) {
-        return Err(SceneError::Shape {
-            what: "feats [M, F]",
-            expected: format!("a multiple of {m}"),
-            got: format!("{} values", feats.len()),
-        });
+        return Err(SceneError::from(ShapeError::new(
+            "feats [M, F]",
+            format!("a multiple of {m}"),
+            format!("{} values", feats.len()),
+        )));
     }
     if !(voxel_size.is_finite() && voxel_size > 0.0) {
         return Err(SceneError::Invalid(format!(

@@ -60,13 +60,13 @@ fn scene(seed: u64) -> Scene4D {
             }
         })
         .collect();
-    Scene4D {
-        static_set: set,
-        dynamic: vec![GaussianSet::default(), fish],
+    Scene4D::new(
+        set,
+        vec![GaussianSet::default(), fish],
         frames,
-        water_depth: 100.0,
-        composite: Default::default(),
-    }
+        100.0,
+        Default::default(),
+    )
 }
 
 /// The frames the true scene records (formation at the constant depth the fit is given).
@@ -92,10 +92,8 @@ fn max_err(s: &Scene4D, obs: &[Vec<f32>]) -> f32 {
 fn static_pixels(s: &Scene4D) -> Vec<Vec<bool>> {
     (0..s.frames.len())
         .map(|i| {
-            let only = Scene4D {
-                static_set: GaussianSet::default(),
-                ..s.clone()
-            };
+            let mut only = s.clone();
+            only.set_static(GaussianSet::default());
             let r = only.render_frame(i, Water::Without).unwrap();
             r.alpha.iter().map(|&a| a < 1e-3).collect()
         })
@@ -144,9 +142,7 @@ fn fit_recovers_frames_rendered_from_known_colours() {
         let stat = static_pixels(&truth);
         // Start from every Gaussian grey.
         let mut s = truth.clone();
-        for h in s.static_set.harmonics.iter_mut() {
-            *h = 0.0;
-        }
+        s.update_static(|set| set.harmonics.fill(0.0));
         for h in s.dynamic[1].harmonics.iter_mut() {
             *h = 0.0;
         }
@@ -262,7 +258,7 @@ fn bad_input_is_an_error() {
     let e = fit_colours(&mut s, &bad, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("NaN"), "{e}");
     let mut s3 = truth.clone();
-    s3.static_set.sh_degree = 1;
+    s3.update_static(|set| set.sh_degree = 1);
     let e = fit_colours(&mut s3, &t, &FitConfig::default()).unwrap_err();
     assert!(e.to_string().contains("degree"), "{e}");
 }
@@ -277,7 +273,7 @@ fn static_only_term_fits_static_colours_that_frame_gaussians_hide() {
     truth.dynamic = vec![GaussianSet::default(), GaussianSet::default()];
     let obs = recorded(&truth);
     let depth = vec![DEPTH; W * H];
-    let s0 = &truth.static_set;
+    let s0 = &truth.static_set();
     let mut cover = GaussianSet::default();
     for g in 0..s0.len() {
         let m = &s0.means[3 * g..3 * g + 3];
@@ -297,7 +293,7 @@ fn static_only_term_fits_static_colours_that_frame_gaussians_hide() {
         cover.len()
     );
     let mut start = truth.clone();
-    start.static_set.harmonics.fill(0.0);
+    start.update_static(|set| set.harmonics.fill(0.0));
     start.dynamic = vec![cover.clone(), cover];
     // No moving object: every pixel shows the static scene.
     let every = vec![vec![true; W * H]; 2];

@@ -11,35 +11,6 @@ use crate::render::{render, render_backward, Cotangents, Render, RenderSettings}
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use std::sync::Mutex;
 
-/// Intrinsics, image size and planes of the camera; the pose is a tensor input.
-#[derive(Clone, Debug)]
-pub struct Intrinsics {
-    pub width: usize,
-    pub height: usize,
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
-    pub near: f32,
-    pub far: f32,
-}
-
-impl Intrinsics {
-    /// Intrinsics of a camera (its pose is dropped).
-    pub fn of(cam: &Camera<f32>) -> Self {
-        Intrinsics {
-            width: cam.width,
-            height: cam.height,
-            fx: cam.fx,
-            fy: cam.fy,
-            cx: cam.cx,
-            cy: cam.cy,
-            near: cam.near,
-            far: cam.far,
-        }
-    }
-}
-
 /// Rendered images as tensors.
 #[derive(Clone, Debug)]
 pub struct RenderedTensors {
@@ -55,7 +26,8 @@ pub struct RenderedTensors {
 type Cached = (Gaussians<f32>, Camera<f32>, Render<f32>);
 
 struct RasterOp {
-    intr: Intrinsics,
+    /// Image size, intrinsics and planes; the pose comes with the inputs.
+    lens: Camera<f32>,
     settings: RenderSettings<f32>,
     sh_degree: usize,
     n: usize,
@@ -105,18 +77,8 @@ impl RasterOp {
         for i in 0..4 {
             v[i].copy_from_slice(&extras[4 * i..4 * i + 4]);
         }
-        let i = &self.intr;
-        let cam = Camera {
-            width: i.width,
-            height: i.height,
-            fx: i.fx,
-            fy: i.fy,
-            cx: i.cx,
-            cy: i.cy,
-            near: i.near,
-            far: i.far,
-            cam_from_world: v,
-        };
+        let mut cam = self.lens.clone();
+        cam.cam_from_world = v;
         Ok((g, cam))
     }
 
@@ -156,7 +118,7 @@ impl CustomOp2 for RasterOp {
         }
         Ok((
             CpuStorage::F32(out),
-            Shape::from((self.intr.height, self.intr.width, 5)),
+            Shape::from((self.lens.height, self.lens.width, 5)),
         ))
     }
 
@@ -217,7 +179,9 @@ impl CustomOp2 for RasterOp {
 /// Differentiable rasterization of candle tensors.
 ///
 /// Shapes: `means [N,3]`, `quats_wxyz [N,4]`, `log_scales [N,3]`, `opacity_logits [N]`,
-/// `sh [N,K,3]`, `background [3]`, `cam_from_world [4,4]`; all f32 on the CPU.
+/// `sh [N,K,3]`, `background [3]`, `cam_from_world [4,4]`; all f32 on the CPU. `lens` gives the
+/// image size, intrinsics and near / far planes; its own `cam_from_world` is not used (the pose
+/// is the tensor input, so it gets a gradient).
 #[allow(clippy::too_many_arguments)]
 pub fn rasterize(
     means: &Tensor,
@@ -227,7 +191,7 @@ pub fn rasterize(
     sh: &Tensor,
     background: &Tensor,
     cam_from_world: &Tensor,
-    intrinsics: &Intrinsics,
+    lens: &Camera<f32>,
     settings: &RenderSettings<f32>,
 ) -> candle_core::Result<RenderedTensors> {
     let n = means.dim(0)?;
@@ -274,7 +238,7 @@ pub fn rasterize(
     let extras =
         Tensor::cat(&[cam_from_world.flatten_all()?, background.clone()], 0)?.contiguous()?;
     let op = RasterOp {
-        intr: intrinsics.clone(),
+        lens: lens.clone(),
         settings: settings.clone(),
         sh_degree: degree,
         n,

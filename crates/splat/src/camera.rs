@@ -18,8 +18,35 @@ pub const DEFAULT_NEAR: f64 = 0.01;
 /// gsplat's default far plane.
 pub const DEFAULT_FAR: f64 = 1e10;
 
-/// A pinhole camera with an image size, near/far planes and a world-to-camera pose.
-#[derive(Clone, Debug, PartialEq)]
+/// Pinhole intrinsics in pixels (pixel centres at `+0.5`), as datasets and reconstructions
+/// store them (f64); [`Camera::from_parts`] makes the renderer's camera of them and a pose.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// `[fx, fy, cx, cy]`.
+    pub fn to_array(self) -> [f64; 4] {
+        [self.fx, self.fy, self.cx, self.cy]
+    }
+}
+
+/// A pinhole camera with an image size, near/far planes and a world-to-camera pose: the one
+/// camera of the workspace, also the `camera.json` file of `nemosplat render`
+/// (`{"width", "height", "fx", "fy", "cx", "cy", "cam_from_world": 4x4 row-major, "near"?,
+/// "far"?}`, read as `Camera<f64>` by [`Camera::read`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(
+    deny_unknown_fields,
+    bound(
+        serialize = "T: Serialize",
+        deserialize = "T: serde::de::DeserializeOwned"
+    )
+)]
 pub struct Camera<T: Real> {
     pub width: usize,
     pub height: usize,
@@ -27,10 +54,19 @@ pub struct Camera<T: Real> {
     pub fy: T,
     pub cx: T,
     pub cy: T,
-    pub near: T,
-    pub far: T,
     /// World-to-camera transform, row-major; the last row is expected to be (0,0,0,1).
     pub cam_from_world: Mat4<T>,
+    #[serde(default = "default_near")]
+    pub near: T,
+    #[serde(default = "default_far")]
+    pub far: T,
+}
+
+fn default_near<T: Real>() -> T {
+    T::c(DEFAULT_NEAR)
+}
+fn default_far<T: Real>() -> T {
+    T::c(DEFAULT_FAR)
 }
 
 impl<T: Real> Camera<T> {
@@ -89,6 +125,20 @@ impl<T: Real> Camera<T> {
         Ok([inv[0][3], inv[1][3], inv[2][3]])
     }
 
+    /// `[fx, fy, cx, cy]`.
+    pub fn k(&self) -> [T; 4] {
+        [self.fx, self.fy, self.cx, self.cy]
+    }
+
+    /// The `[R | t]` rows of `cam_from_world`.
+    pub fn cam_from_world_3x4(&self) -> [[T; 4]; 3] {
+        [
+            self.cam_from_world[0],
+            self.cam_from_world[1],
+            self.cam_from_world[2],
+        ]
+    }
+
     /// The same camera in another scalar type.
     pub fn cast<U: Real>(&self) -> Camera<U> {
         Camera {
@@ -145,58 +195,17 @@ impl<T: Real> Camera<T> {
     }
 }
 
-/// The `camera.json` file of `nemosplat render`:
-/// `{"width", "height", "fx", "fy", "cx", "cy", "cam_from_world": 4x4 row-major, "near"?, "far"?}`.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct CameraFile {
-    pub width: usize,
-    pub height: usize,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-    pub cam_from_world: [[f64; 4]; 4],
-    #[serde(default = "default_near")]
-    pub near: f64,
-    #[serde(default = "default_far")]
-    pub far: f64,
-}
-
-fn default_near() -> f64 {
-    DEFAULT_NEAR
-}
-fn default_far() -> f64 {
-    DEFAULT_FAR
-}
-
-impl CameraFile {
-    /// Reads and validates a camera file.
+impl Camera<f64> {
+    /// Reads and validates a `camera.json` file.
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| SplatError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        let file: CameraFile = serde_json::from_str(&text)
+        let cam: Camera<f64> = serde_json::from_str(&text)
             .map_err(|e| SplatError::file(path, format!("not a valid camera file: {e}")))?;
-        file.to_camera::<f64>()
-            .validate()
+        cam.validate()
             .map_err(|e| SplatError::file(path, e.to_string()))?;
-        Ok(file)
-    }
-
-    /// The camera in scalar type `T`.
-    pub fn to_camera<T: Real>(&self) -> Camera<T> {
-        Camera {
-            width: self.width,
-            height: self.height,
-            fx: T::c(self.fx),
-            fy: T::c(self.fy),
-            cx: T::c(self.cx),
-            cy: T::c(self.cy),
-            near: T::c(self.near),
-            far: T::c(self.far),
-            cam_from_world: cast4(&self.cam_from_world),
-        }
+        Ok(cam)
     }
 }

@@ -2,16 +2,48 @@
 
 use std::path::PathBuf;
 
+/// An array whose length or shape does not fit: the one shape error of the workspace, which
+/// every crate's error enum wraps (`#[error(transparent)] Shape(#[from] ShapeError)`).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("shape mismatch in `{what}`: expected {expected}, got {got}")]
+pub struct ShapeError {
+    /// The array or input at fault.
+    pub what: String,
+    /// What it should be (`"[N, 3]"`, `"12 values"`).
+    pub expected: String,
+    /// What it is.
+    pub got: String,
+}
+
+impl ShapeError {
+    pub fn new(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> Self {
+        ShapeError {
+            what: what.into(),
+            expected: expected.to_string(),
+            got: got.to_string(),
+        }
+    }
+
+    /// `Ok` when `got == want` values, else the error naming both counts.
+    pub fn check_len(what: &str, got: usize, want: usize) -> std::result::Result<(), ShapeError> {
+        if got == want {
+            Ok(())
+        } else {
+            Err(ShapeError::new(
+                what,
+                format!("{want} values"),
+                format!("{got} values"),
+            ))
+        }
+    }
+}
+
 /// Errors returned by the rasterizer, the camera and the file readers and writers.
 #[derive(Debug, thiserror::Error)]
 pub enum SplatError {
     /// An input array has the wrong length or an inconsistent shape.
-    #[error("shape mismatch in `{what}`: expected {expected}, got {got}")]
-    Shape {
-        what: String,
-        expected: String,
-        got: String,
-    },
+    #[error(transparent)]
+    Shape(#[from] ShapeError),
     /// An input holds a NaN or infinite value.
     #[error("`{what}` contains a non-finite value at index {index}")]
     NonFinite { what: String, index: usize },
@@ -44,11 +76,7 @@ impl SplatError {
         }
     }
     pub(crate) fn shape(what: &str, expected: impl ToString, got: impl ToString) -> Self {
-        SplatError::Shape {
-            what: what.to_string(),
-            expected: expected.to_string(),
-            got: got.to_string(),
-        }
+        SplatError::Shape(ShapeError::new(what, expected, got))
     }
 }
 

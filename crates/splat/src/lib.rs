@@ -17,6 +17,7 @@ pub mod error;
 pub mod gaussians;
 pub mod ply;
 pub mod project;
+pub mod quat;
 pub mod raster;
 pub mod real;
 pub mod reference;
@@ -25,8 +26,8 @@ pub mod sh;
 pub mod simd;
 pub mod splat_format;
 
-pub use camera::{Camera, CameraFile};
-pub use error::{Result, SplatError};
+pub use camera::{Camera, Intrinsics};
+pub use error::{Result, ShapeError, SplatError};
 pub use gaussians::{num_sh_coeffs, Gaussians};
 pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
 pub use raster::CompositeWeights;

@@ -5,6 +5,7 @@
 use crate::camera::Camera;
 use crate::error::{Result, SplatError};
 use crate::gaussians::{sigmoid, Gaussians};
+use crate::quat;
 use crate::real::{invert4, matmul3, matvec3, transpose3, Mat3, Mat4, Real};
 use crate::sh::{sh_to_color, sh_to_color_backward};
 use serde::{Deserialize, Serialize};
@@ -165,38 +166,6 @@ impl<T: Real> CamCtx<T> {
     }
 }
 
-/// Rotation matrix of a unit quaternion (w, x, y, z), gsplat `_quat_to_rotmat`.
-#[inline(always)]
-pub fn quat_to_rotmat<T: Real>(q: [T; 4]) -> Mat3<T> {
-    let [w, x, y, z] = q;
-    let one = T::one();
-    let two = T::c(2.0);
-    [
-        [
-            one - two * (y * y + z * z),
-            two * (x * y - w * z),
-            two * (x * z + w * y),
-        ],
-        [
-            two * (x * y + w * z),
-            one - two * (x * x + z * z),
-            two * (y * z - w * x),
-        ],
-        [
-            two * (x * z - w * y),
-            two * (y * z + w * x),
-            one - two * (x * x + y * y),
-        ],
-    ]
-}
-
-#[inline(always)]
-fn normalize4<T: Real>(q: [T; 4]) -> ([T; 4], T) {
-    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-    let d = n.max(T::c(1e-12));
-    ([q[0] / d, q[1] / d, q[2] / d, q[3] / d], d)
-}
-
 /// Everything the forward computes for one Gaussian that its backward needs again.
 struct Fwd<T> {
     qn: [T; 4],
@@ -227,8 +196,8 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         g.quats_wxyz[4 * i + 2],
         g.quats_wxyz[4 * i + 3],
     ];
-    let (qn, qnorm) = normalize4(q);
-    let rot = quat_to_rotmat(qn);
+    let (qn, qnorm) = quat::normalize(q);
+    let rot = quat::rotmat_from_unit_wxyz(qn);
     let scale = [
         g.log_scales[3 * i].exp(),
         g.log_scales[3 * i + 1].exp(),

@@ -6,7 +6,7 @@ mod common;
 use candle_core::{Device, Tensor, Var};
 use candle_nn::optim::{Optimizer, ParamsAdamW};
 use common::scenes::*;
-use nemosplat_splat::autograd::{rasterize, Intrinsics};
+use nemosplat_splat::autograd::rasterize;
 use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
 
 struct Vars {
@@ -51,7 +51,7 @@ fn run(
         v.sh.as_tensor(),
         v.bg.as_tensor(),
         v.pose.as_tensor(),
-        &Intrinsics::of(cam),
+        cam,
         s,
     )
     .expect("rasterize")

@@ -311,7 +311,7 @@ fn sizes_in_headers_are_checked_before_allocating() {
             "cam_from_world": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
     )
     .unwrap();
-    let e = nemosplat_splat::CameraFile::read(&p)
+    let e = nemosplat_splat::Camera::<f64>::read(&p)
         .unwrap_err()
         .to_string();
     assert!(e.contains("camera.json") && e.contains("limit"), "{e}");

@@ -21,12 +21,8 @@ pub mod trainer;
 /// Errors of the training library.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
-    #[error("{what}: expected {expected}, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: String,
-        got: String,
-    },
+    #[error(transparent)]
+    Shape(#[from] nemosplat_splat::ShapeError),
     #[error("{0}")]
     Invalid(String),
     #[error("candle: {0}")]

@@ -15,6 +15,7 @@ use crate::{Result, TrainError};
 use candle_core::{DType, Tensor, D};
 use nemosplat_medium::losses::MediumLossWeights;
 pub use nemosplat_medium::losses::{far_water_mask, l_binf, l_j, l_jerlov, l_tv};
+use nemosplat_splat::ShapeError;
 use serde::{Deserialize, Serialize};
 
 /// Probabilities are clamped to `[EPS_PROB, 1 - EPS_PROB]` inside the BCE (log 0 would be -inf).
@@ -89,22 +90,22 @@ impl Default for LossWeights {
 
 fn same_dims(what: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
     if a.dims() != b.dims() {
-        return Err(TrainError::Shape {
+        return Err(TrainError::from(ShapeError::new(
             what,
-            expected: format!("{:?} (the prediction's shape)", a.dims()),
-            got: format!("{:?}", b.dims()),
-        });
+            format!("{:?} (the prediction's shape)", a.dims()),
+            format!("{:?}", b.dims()),
+        )));
     }
     Ok(())
 }
 
 fn last_dim(what: &'static str, t: &Tensor, n: usize) -> Result<()> {
     if t.rank() == 0 || t.dims()[t.rank() - 1] != n {
-        return Err(TrainError::Shape {
+        return Err(TrainError::from(ShapeError::new(
             what,
-            expected: format!("[.., {n}]"),
-            got: format!("{:?}", t.dims()),
-        });
+            format!("[.., {n}]"),
+            format!("{:?}", t.dims()),
+        )));
     }
     Ok(())
 }
@@ -168,11 +169,11 @@ pub fn l_dt(
 pub fn l_ssi(depth: &Tensor, pseudo: &Tensor, valid: Option<&Tensor>) -> Result<Tensor> {
     same_dims("pseudo-label depth", depth, pseudo)?;
     if depth.rank() != 3 {
-        return Err(TrainError::Shape {
-            what: "depth",
-            expected: "[S, H, W]".into(),
-            got: format!("{:?}", depth.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "depth",
+            "[S, H, W]",
+            format!("{:?}", depth.dims()),
+        )));
     }
     let dd = depth
         .clamp(1e-6, f64::INFINITY)?
@@ -217,11 +218,11 @@ pub fn bce_elementwise(p: &Tensor, y: &Tensor) -> Result<Tensor> {
 pub fn dice(p: &Tensor, y: &Tensor) -> Result<Tensor> {
     same_dims("mask target", p, y)?;
     if p.rank() != 3 {
-        return Err(TrainError::Shape {
-            what: "mask",
-            expected: "[S, H, W]".into(),
-            got: format!("{:?}", p.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "mask",
+            "[S, H, W]",
+            format!("{:?}", p.dims()),
+        )));
     }
     let y = y.to_dtype(p.dtype())?;
     let inter = p.mul(&y)?.sum((1, 2))?;
@@ -261,11 +262,11 @@ pub fn l_wat(prob: &Tensor, target: &Tensor, w_bound: &Tensor) -> Result<Tensor>
     let b = bce_elementwise(prob, target)?;
     let r = b.rank();
     if w_bound.rank() != 2 || r < 2 || w_bound.dims() != &b.dims()[r - 2..] {
-        return Err(TrainError::Shape {
-            what: "boundary weight",
-            expected: format!("{:?}", &b.dims()[r.saturating_sub(2)..]),
-            got: format!("{:?}", w_bound.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "boundary weight",
+            format!("{:?}", &b.dims()[r.saturating_sub(2)..]),
+            format!("{:?}", w_bound.dims()),
+        )));
     }
     let wb = b.broadcast_mul(&w_bound.to_dtype(b.dtype())?)?.mean_all()?;
     Ok((wb + (dice(prob, target)? * 0.5)?)?)
@@ -285,18 +286,18 @@ pub fn l_sem(
     let (s, e, h, w) = embedding.dims4()?;
     let (k, e2) = class_text.dims2()?;
     if e2 != e {
-        return Err(TrainError::Shape {
-            what: "class text embeddings",
-            expected: format!("[K, {e}] (the embedding width)"),
-            got: format!("{:?}", class_text.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "class text embeddings",
+            format!("[K, {e}] (the embedding width)"),
+            format!("{:?}", class_text.dims()),
+        )));
     }
     if class_map.dims() != [s, h, w] {
-        return Err(TrainError::Shape {
-            what: "class map",
-            expected: format!("[{s}, {h}, {w}]"),
-            got: format!("{:?}", class_map.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "class map",
+            format!("[{s}, {h}, {w}]"),
+            format!("{:?}", class_map.dims()),
+        )));
     }
     let ids = class_map.to_dtype(DType::U32)?.flatten_all()?;
     let max = ids.max(0)?.to_scalar::<u32>()? as usize;
@@ -323,11 +324,11 @@ pub fn l_phys_render(
 ) -> Result<Tensor> {
     same_dims("rendered I_obs", i_raw, i_obs)?;
     if i_raw.rank() != 4 {
-        return Err(TrainError::Shape {
-            what: "I_raw",
-            expected: "[S, H, W, 3]".into(),
-            got: format!("{:?}", i_raw.dims()),
-        });
+        return Err(TrainError::from(ShapeError::new(
+            "I_raw",
+            "[S, H, W, 3]",
+            format!("{:?}", i_raw.dims()),
+        )));
     }
     last_dim("I_raw", i_raw, 3)?;
     let l2 = i_raw.sub(i_obs)?.sqr()?.mean_all()?;

@@ -20,7 +20,7 @@ use crate::losses::*;
 use crate::{Result, TrainError};
 use candle_core::{DType, Device, Tensor};
 use nemosplat_model::nemosplat::{ClipOutput, Heads, NemoSplatNet};
-use nemosplat_splat::autograd::{rasterize, Intrinsics};
+use nemosplat_splat::autograd::rasterize;
 use nemosplat_splat::RenderSettings;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -326,16 +326,11 @@ fn render_terms(
     let quats_all = Tensor::cat(&quats, 0)?;
     let scales_all = Tensor::cat(&log_scales, 0)?;
     let sh_all = Tensor::cat(&sh, 0)?;
-    let intr = Intrinsics {
-        width: wh,
-        height: hh,
-        fx: k[0] / 2.0,
-        fy: k[1] / 2.0,
-        cx: k[2] / 2.0,
-        cy: k[3] / 2.0,
-        near: 0.01,
-        far: 1e4,
-    };
+    // The lens of the half-resolution render; each frame's pose is a tensor input.
+    let identity = std::array::from_fn(|i| std::array::from_fn(|j| f64::from(u8::from(i == j))));
+    let mut lens =
+        nemosplat_splat::Camera::<f32>::from_parts(wh, hh, k.map(|v| f64::from(v / 2.0)), identity);
+    lens.far = 1e4;
     let settings = RenderSettings::<f32>::default();
     let bg = Tensor::zeros(3, DType::F32, &dev)?;
     // Open water lies this far (normalised units): e^{-beta * far} is 0 for any trained beta.
@@ -389,7 +384,7 @@ fn render_terms(
             &sh_all,
             &bg,
             &cam,
-            &intr,
+            &lens,
             &settings,
         )?;
         let j_gs = r.rgb.clamp(0.0, 1.0)?; // [hh, wh, 3]

@@ -89,42 +89,9 @@ pub fn rotate_frame(f: &Frame3, axis: V3, angle: f64) -> Frame3 {
 
 /// Unit quaternion (w, x, y, z) of the rotation whose columns are `f`.
 pub fn quat_of(f: &Frame3) -> [f64; 4] {
-    // m[i][j] = f[j][i]
-    let m = |i: usize, j: usize| f[j][i];
-    let tr = m(0, 0) + m(1, 1) + m(2, 2);
-    let q = if tr > 0.0 {
-        let s = (tr + 1.0).sqrt() * 2.0;
-        [
-            0.25 * s,
-            (m(2, 1) - m(1, 2)) / s,
-            (m(0, 2) - m(2, 0)) / s,
-            (m(1, 0) - m(0, 1)) / s,
-        ]
-    } else if m(0, 0) > m(1, 1) && m(0, 0) > m(2, 2) {
-        let s = (1.0 + m(0, 0) - m(1, 1) - m(2, 2)).sqrt() * 2.0;
-        [
-            (m(2, 1) - m(1, 2)) / s,
-            0.25 * s,
-            (m(0, 1) + m(1, 0)) / s,
-            (m(0, 2) + m(2, 0)) / s,
-        ]
-    } else if m(1, 1) > m(2, 2) {
-        let s = (1.0 + m(1, 1) - m(0, 0) - m(2, 2)).sqrt() * 2.0;
-        [
-            (m(0, 2) - m(2, 0)) / s,
-            (m(0, 1) + m(1, 0)) / s,
-            0.25 * s,
-            (m(1, 2) + m(2, 1)) / s,
-        ]
-    } else {
-        let s = (1.0 + m(2, 2) - m(0, 0) - m(1, 1)).sqrt() * 2.0;
-        [
-            (m(1, 0) - m(0, 1)) / s,
-            (m(0, 2) + m(2, 0)) / s,
-            (m(1, 2) + m(2, 1)) / s,
-            0.25 * s,
-        ]
-    };
+    // r[i][j] = f[j][i]
+    let r: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| f[j][i]));
+    let q = nemosplat_splat::quat::wxyz_from_rotmat(&r);
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
 }

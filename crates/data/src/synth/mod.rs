@@ -302,19 +302,12 @@ impl World {
 
     /// The camera of frame time `f`.
     pub fn camera(&self, f: f64) -> Camera<f32> {
-        let k = self.config.intrinsics();
-        let file = nemosplat_splat::CameraFile {
-            width: self.config.width,
-            height: self.config.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            cam_from_world: self.pose(f),
-            near: 0.01,
-            far: 1e10,
-        };
-        file.to_camera()
+        Camera::from_parts(
+            self.config.width,
+            self.config.height,
+            self.config.intrinsics().to_array(),
+            self.pose(f),
+        )
     }
 
     /// Renders all ground truth of frame time `f`.

@@ -91,15 +91,16 @@ pub fn merge_to_budget(set: &GaussianSet, budget: usize) -> GaussianSet {
         if r.determinant() < 0.0 {
             r.column_mut(2).neg_mut();
         }
-        let q = nalgebra::UnitQuaternion::from_matrix(&r);
+        let rot: [[f64; 3]; 3] = std::array::from_fn(|a| std::array::from_fn(|b| r[(a, b)]));
+        let q =
+            nemosplat_splat::quat::xyzw_from_wxyz(nemosplat_splat::quat::wxyz_from_rotmat(&rot));
         out.means.extend(mean.map(|x| x as f32));
         out.opacities
             .push(m.iter().map(|&i| set.opacities[i]).fold(0.0, f32::max));
         for a in 0..3 {
             out.scales.push(eig.eigenvalues[a].max(1e-12).sqrt() as f32);
         }
-        out.rotations_xyzw
-            .extend([q.i as f32, q.j as f32, q.k as f32, q.w as f32]);
+        out.rotations_xyzw.extend(q.map(|v| v as f32));
         for j in 0..3 * kk {
             let s: f64 = m
                 .iter()

@@ -794,7 +794,7 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
     let fy = median(rec.frames.iter().map(|f| f.intrinsics.fy).collect());
     let params = SceneParams {
         static_g: with_sh_degree(
-            &budget::merge_to_budget(&rec.scene.static_set, cfg.init_gaussians).to_splat(),
+            &budget::merge_to_budget(rec.scene.static_set(), cfg.init_gaussians).to_splat(),
             cfg.sh_degree,
         ),
         dynamic: rec
@@ -1262,7 +1262,7 @@ fn write_back(
     }
     let p = &params;
     if refined_scene {
-        rec.scene.static_set = GaussianSet::from_splat(&p.static_g);
+        rec.scene.set_static(GaussianSet::from_splat(&p.static_g));
         rec.scene.dynamic = p.dynamic.iter().map(GaussianSet::from_splat).collect();
         rec.scene.composite = nemosplat_scene::scene4d::Composite::Coverage;
     }
