@@ -112,7 +112,7 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
     if let Some(m) = &a.set_model {
         let text =
             std::fs::read_to_string(m).with_context(|| format!("reading {}", m.display()))?;
-        let mut cfg: nemosplat_model::nemosplat::NemoSplatConfig = serde_json::from_str(&text)
+        let mut cfg: nemosplat_model::net::NemoSplatConfig = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a NemoSplat configuration", m.display()))?;
         cfg.fusion.tau = taus[b];
         nemosplat_data::io::write_atomic(m, serde_json::to_string_pretty(&cfg)?.as_bytes())?;

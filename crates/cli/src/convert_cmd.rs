@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::DType;
 use clap::{Args, ValueEnum};
 use nemosplat_model::checkpoint::read_pth;
-use nemosplat_model::geometry::IGNORED_PREFIXES;
+use nemosplat_model::streamvggt::geometry::IGNORED_PREFIXES;
 use std::collections::HashMap;
 use std::path::PathBuf;
 

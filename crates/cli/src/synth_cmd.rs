@@ -99,8 +99,8 @@ pub fn run(a: &SynthArgs) -> Result<()> {
         );
         println!(
             "restoration with the true medium: {:.2} dB from the 8-bit files, {:.2} dB in float, on {:.1} % of pixels (transmission above the clamp)",
-            report.restore_psnr_8bit,
-            report.restore_psnr_float,
+            nemosplat_eval::image::psnr_of_se(report.restore_se_8bit),
+            nemosplat_eval::image::psnr_of_se(report.restore_se_float),
             100.0 * report.restore_coverage
         );
         println!(

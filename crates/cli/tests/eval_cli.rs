@@ -4,7 +4,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
 use nemosplat_data::io::{read_rgb, write_rgb_png};
-use nemosplat_eval::ate::{ate, read_tum, Alignment};
+use nemosplat_data::poses::read_trajectory as read_tum;
+use nemosplat_eval::ate::{ate, Alignment};
 use nemosplat_eval::image::{psnr, ssim_3dgs, ssim_skimage};
 use nemosplat_eval::lpips::{default_weights_dir, Lpips, LpipsNet};
 use std::path::Path;

@@ -144,9 +144,9 @@ fn network_and_oracle_reconstructions_run_end_to_end() {
     // Unrefined, the written probability is the paper's fusion of the two written inputs (to
     // the 8-bit steps; away from 0 and 1, where the log-odds amplify them).
     let seq = nemosplat_data::Sequence::open(&prompted).unwrap();
-    let fusion = nemosplat_model::disentangler::FusionConfig::default();
+    let fusion = nemosplat_model::heads::disentangler::FusionConfig::default();
     let (base, sem) = seq.prompt_maps(0).unwrap().unwrap();
-    let want = nemosplat_model::disentangler::fuse_logits(&base, Some(&sem), &fusion);
+    let want = nemosplat_model::heads::disentangler::fuse_logits(&base, Some(&sem), &fusion);
     let got = seq.dynamic_prob(0).unwrap().unwrap();
     let (mut worst, mut n) = (0.0f32, 0);
     for ((g, w), b) in got.iter().zip(&want).zip(&base) {

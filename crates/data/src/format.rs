@@ -30,6 +30,7 @@ pub const HELDOUT_DIR: &str = "heldout";
 /// The RGB layers of a sequence, each a folder of `NAME.png`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Layer {
     /// `images/`: what the camera records (the degraded `I_obs`); the only layer real footage has.
     Images,

@@ -85,10 +85,66 @@ pub fn tum_text(stamps: &[f64], cam_from_world: &[Mat4]) -> String {
     s
 }
 
+/// A trajectory: timestamps (seconds), camera positions in the world and orientations, as a TUM
+/// file stores them (`world_from_cam`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Trajectory {
+    pub stamps: Vec<f64>,
+    pub positions: Vec<[f64; 3]>,
+    /// Orientations (w, x, y, z); not used by the ATE.
+    pub quats_wxyz: Vec<[f64; 4]>,
+}
+
+impl Trajectory {
+    /// Number of poses.
+    pub fn len(&self) -> usize {
+        self.stamps.len()
+    }
+    /// Whether there are no poses.
+    pub fn is_empty(&self) -> bool {
+        self.stamps.is_empty()
+    }
+}
+
+/// Parses TUM text (`timestamp tx ty tz qx qy qz qw`, `#` comments); `name` is used in errors.
+pub fn parse_tum(name: &str, text: &str) -> Result<Trajectory> {
+    let mut t = Trajectory::default();
+    for (ln, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|s| s.parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| DataError::format(name, format!("line {}: {e}", ln + 1)))?;
+        if v.len() != 8 || v.iter().any(|x| !x.is_finite()) {
+            return Err(DataError::format(
+                name,
+                format!(
+                    "line {}: expected 8 finite numbers (timestamp tx ty tz qx qy qz qw), got {}",
+                    ln + 1,
+                    v.len()
+                ),
+            ));
+        }
+        t.stamps.push(v[0]);
+        t.positions.push([v[1], v[2], v[3]]);
+        t.quats_wxyz.push([v[7], v[4], v[5], v[6]]);
+    }
+    Ok(t)
+}
+
+/// Reads a TUM trajectory file.
+pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::format(path, e.to_string()))?;
+    parse_tum(&path.display().to_string(), &text)
+}
+
 /// Reads a TUM file as timestamps and `cam_from_world` poses.
 pub fn read_tum(path: &Path) -> Result<(Vec<f64>, Vec<Mat4>)> {
-    let traj =
-        nemosplat_eval::ate::read_tum(path).map_err(|e| DataError::format(path, e.to_string()))?;
+    let traj = read_trajectory(path)?;
     let mut poses = Vec::with_capacity(traj.len());
     for (p, q) in traj.positions.iter().zip(&traj.quats_wxyz) {
         let w = rigid_from_quat(*q, *p).map_err(|e| DataError::format(path, e.to_string()))?;

@@ -67,10 +67,11 @@ fn restoring_the_written_frames_with_the_true_medium_reaches_40_db() {
             "{}: restoration PSNR {psnr:.2} dB < 40",
             preset.name()
         );
+        let (se8, n8) = report.restore_se_8bit;
+        let reported = -10.0 * (se8 / n8 as f64).log10();
         assert!(
-            (report.restore_psnr_8bit - psnr).abs() < 0.05,
-            "the report ({:.3}) measures what the files give ({psnr:.3})",
-            report.restore_psnr_8bit
+            (reported - psnr).abs() < 0.05,
+            "the report ({reported:.3}) measures what the files give ({psnr:.3})"
         );
     }
 }

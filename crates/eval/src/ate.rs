@@ -1,72 +1,12 @@
 //! Absolute trajectory error exactly as evo 1.38.1 `evo_ape` (translation part) computes it:
-//! TUM files, nearest-timestamp association, Umeyama alignment (none, SE(3), Sim(3)) and error
+//! trajectories of TUM files (read by `nemosplat_data::poses`), nearest-timestamp association, Umeyama alignment (none, SE(3), Sim(3)) and error
 //! statistics (`shared/fixtures/metrics/ate/README.md`, "Exact definitions").
 
 use crate::{EvalError, Result};
 use nalgebra::{Matrix3, Vector3};
-use std::path::Path;
 
-/// A trajectory: timestamps (seconds) and camera positions in the world.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Trajectory {
-    pub stamps: Vec<f64>,
-    pub positions: Vec<[f64; 3]>,
-    /// Orientations (w, x, y, z); not used by the ATE.
-    pub quats_wxyz: Vec<[f64; 4]>,
-}
-
-impl Trajectory {
-    /// Number of poses.
-    pub fn len(&self) -> usize {
-        self.stamps.len()
-    }
-    /// Whether there are no poses.
-    pub fn is_empty(&self) -> bool {
-        self.stamps.is_empty()
-    }
-}
-
-/// Parses TUM text (`timestamp tx ty tz qx qy qz qw`, `#` comments); `name` is used in errors.
-pub fn parse_tum(name: &str, text: &str) -> Result<Trajectory> {
-    let mut t = Trajectory::default();
-    for (ln, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let v: Vec<f64> = line
-            .split_whitespace()
-            .map(|s| s.parse::<f64>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|e| EvalError::File {
-                path: name.to_string(),
-                msg: format!("line {}: {e}", ln + 1),
-            })?;
-        if v.len() != 8 || v.iter().any(|x| !x.is_finite()) {
-            return Err(EvalError::File {
-                path: name.to_string(),
-                msg: format!(
-                    "line {}: expected 8 finite numbers (timestamp tx ty tz qx qy qz qw), got {}",
-                    ln + 1,
-                    v.len()
-                ),
-            });
-        }
-        t.stamps.push(v[0]);
-        t.positions.push([v[1], v[2], v[3]]);
-        t.quats_wxyz.push([v[7], v[4], v[5], v[6]]);
-    }
-    Ok(t)
-}
-
-/// Reads a TUM trajectory file.
-pub fn read_tum(path: &Path) -> Result<Trajectory> {
-    let text = std::fs::read_to_string(path).map_err(|e| EvalError::File {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })?;
-    parse_tum(&path.display().to_string(), &text)
-}
+/// The trajectory type, read from TUM files by `nemosplat_data::poses::read_trajectory`.
+pub use nemosplat_data::poses::Trajectory;
 
 /// evo's `sync.associate_trajectories(ref, est, max_diff, offset_2 = 0)`: iterate over the
 /// trajectory with fewer poses (est when equal), match each stamp to the nearest stamp of the
@@ -107,6 +47,7 @@ pub fn associate(
 
 /// How the estimate is aligned onto the reference before the error is taken.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Alignment {
     /// No alignment (`evo_ape` without flags).
     None,

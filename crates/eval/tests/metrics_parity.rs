@@ -2,7 +2,8 @@
 //! every case in `$NEMOSPLAT_FIXTURES/metrics/` (default `../shared/fixtures`); fails when none.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
-use nemosplat_eval::ate::{ate, read_tum, Alignment};
+use nemosplat_data::poses::read_trajectory as read_tum;
+use nemosplat_eval::ate::{ate, Alignment};
 use nemosplat_eval::image::{psnr, ssim_3dgs, ssim_skimage};
 use std::path::{Path, PathBuf};
 
@@ -181,7 +182,7 @@ fn a_trajectory_against_itself_has_zero_error_and_bad_files_are_named() {
         let res = ate(&r, &r, align, 0.01).unwrap();
         assert!(res.rmse <= 1e-9, "{align:?}: rmse {}", res.rmse);
     }
-    let e = nemosplat_eval::ate::parse_tum("bad.txt", "1.0 2 3\n").unwrap_err();
+    let e = nemosplat_data::poses::parse_tum("bad.txt", "1.0 2 3\n").unwrap_err();
     assert!(
         e.to_string().contains("bad.txt") && e.to_string().contains("line 1"),
         "{e}"

@@ -8,38 +8,29 @@
 //! Every op on the forward path has a backward in candle (composed LayerNorm, softmax and RoPE;
 //! resizes as interpolation matrices), so the network can be trained.
 //!
-//! Beside it: the Gaussian head (AnySplat-exact, [`gaussian_head`]), the Promptable Dynamic
-//! Disentangler with the logit fusion ([`disentangler`]), the media head ([`media_head`]), the
-//! text encoders (MiniLM and CLIP, [`text`]), the whole network ([`nemosplat`]), checkpoints by
-//! key path ([`checkpoint`]) and LoRA ([`lora`]).
+//! Folders follow the network: the building blocks ([`nn`]: Linear with its LoRA adapter,
+//! LayerNorm, attention, transformer blocks, resizing), the geometry estimator
+//! ([`streamvggt`]), the heads on its tokens ([`heads`]: AnySplat-exact Gaussian head, the
+//! Promptable Dynamic Disentangler with the logit fusion, the media head) and the text encoders
+//! ([`text`]: MiniLM and CLIP). Beside them: the whole network ([`net`]), checkpoints by key path
+//! ([`checkpoint`]), attaching LoRA adapters ([`lora`]) and finding a model ([`resolve`]).
 //!
 //! What it does not do: the point and track heads of StreamVGGT (not needed; their keys are
 //! skipped), training (`nemosplat-train`), turning predictions into a scene (`nemosplat-scene`).
 
-pub mod aggregator;
-pub mod block;
-pub mod camera_head;
 pub mod checkpoint;
-pub mod config;
-pub mod disentangler;
-pub mod dpt;
 pub mod error;
-pub mod gaussian_head;
-pub mod geometry;
-pub mod interp;
+pub mod heads;
 pub mod lora;
-pub mod media_head;
-pub mod nemosplat;
-pub mod ops;
-pub mod pose;
-pub mod preprocess;
+pub mod net;
+pub mod nn;
 pub mod resolve;
+pub mod streamvggt;
 pub mod text;
-pub mod tokenizer;
 
-pub use aggregator::CachePolicy;
-pub use camera_head::CameraStream;
 pub use checkpoint::{Checkpoint, Composite, RandomInit, ShapeRecorder, Source, Vb};
-pub use config::GeometryConfig;
 pub use error::{ModelError, Result};
-pub use geometry::{GeometryNet, GeometryOutput, GeometryStream};
+pub use streamvggt::aggregator::CachePolicy;
+pub use streamvggt::camera_head::CameraStream;
+pub use streamvggt::config::GeometryConfig;
+pub use streamvggt::geometry::{GeometryNet, GeometryOutput, GeometryStream};

@@ -3,34 +3,13 @@
 //! (alpha / r) B A x` with `A: [r, in]` drawn from a seeded uniform (Kaiming, as `peft`) and
 //! `B: [out, r] = 0`, so an attached adapter starts as the identity change.
 
-use crate::aggregator::Aggregator;
-use crate::block::Block;
+use crate::nn::block::Block;
+use crate::nn::ops::Lora;
+use crate::streamvggt::aggregator::Aggregator;
 use crate::Result;
 use candle_core::{Tensor, Var};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-
-/// The adapter of one linear layer.
-#[derive(Clone, Debug)]
-pub struct Lora {
-    pub a: Var,
-    pub b: Var,
-    pub scale: f64,
-}
-
-impl Lora {
-    /// `(alpha / r) (x A^T) B^T` for `x: [..., in]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims().to_vec();
-        let input = dims[dims.len() - 1];
-        let rows: usize = dims[..dims.len() - 1].iter().product();
-        let h = x.reshape((rows, input))?.matmul(&self.a.as_tensor().t()?)?;
-        let y = (h.matmul(&self.b.as_tensor().t()?)? * self.scale)?;
-        let mut shape = dims[..dims.len() - 1].to_vec();
-        shape.push(self.b.dim(0)?);
-        Ok(y.reshape(shape)?)
-    }
-}
 
 /// Which linears of a block get an adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -79,7 +58,7 @@ impl Default for LoraConfig {
 }
 
 fn adapter(
-    l: &mut crate::ops::Linear,
+    l: &mut crate::nn::ops::Linear,
     cfg: &LoraConfig,
     rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Result<Var> {
@@ -102,7 +81,7 @@ fn adapter(
 }
 
 /// The linear of `b` that `t` names.
-fn target_linear(b: &mut Block, t: LoraTarget) -> &mut crate::ops::Linear {
+fn target_linear(b: &mut Block, t: LoraTarget) -> &mut crate::nn::ops::Linear {
     match t {
         LoraTarget::Qkv => &mut b.attn.qkv,
         LoraTarget::Proj => &mut b.attn.proj,

@@ -3,7 +3,7 @@
 //! `model.json` beside it (else the named configuration), and the prompt's text encoder
 //! (MiniLM by default, CLIP's text tower from a folder), whose width the disentangler follows.
 
-use crate::nemosplat::{NemoSplatConfig, NemoSplatNet};
+use crate::net::{NemoSplatConfig, NemoSplatNet};
 use crate::text::{ClipText, MiniLm, TextEncoder};
 use crate::{Checkpoint, ModelError, RandomInit, Result};
 use candle_core::{DType, Device, Tensor};
@@ -110,7 +110,7 @@ pub fn resolve(req: &ModelRequest<'_>) -> Result<Resolved> {
         Some(p) => {
             let ck = Checkpoint::from_safetensors(p, DType::F32, &Device::Cpu)?;
             let net = NemoSplatNet::from_source(&ck, &config)?;
-            ck.finish(&crate::geometry::IGNORED_PREFIXES)?;
+            ck.finish(&crate::streamvggt::geometry::IGNORED_PREFIXES)?;
             net
         }
     };

@@ -7,7 +7,7 @@ mod common;
 
 use candle_core::{DType, Tensor};
 use common::check;
-use nemosplat_model::gaussian_head::{GaussianHead, GaussianHeadConfig};
+use nemosplat_model::heads::gaussian_head::{GaussianHead, GaussianHeadConfig};
 use nemosplat_model::{Checkpoint, ShapeRecorder, Vb};
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -149,7 +149,7 @@ fn anysplat_head_parameters_equal_the_checkpoint_manifest() {
 
 #[test]
 fn streamvggt_and_anysplat_checkpoints_load_into_the_whole_network() {
-    use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet};
+    use nemosplat_model::net::{NemoSplatConfig, NemoSplatNet};
     use nemosplat_model::{Composite, RandomInit};
     let j = gs_cases().into_iter().next().unwrap();
     let name = j["name"].as_str().unwrap();

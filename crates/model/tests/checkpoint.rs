@@ -8,7 +8,7 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use common::{cases, check, config, fixture_dir, tensors};
-use nemosplat_model::tokenizer::Tokenizer;
+use nemosplat_model::streamvggt::tokenizer::Tokenizer;
 use nemosplat_model::{Checkpoint, GeometryConfig, GeometryNet, ShapeRecorder};
 use std::collections::{BTreeMap, HashMap};
 
@@ -217,7 +217,7 @@ fn pos_embed_resize_matches_every_target_grid() {
         register_tokens: z(&[1, 4, c]),
         mask_token: z(&[1, c]),
         blocks: vec![],
-        norm: nemosplat_model::ops::LayerNorm {
+        norm: nemosplat_model::nn::ops::LayerNorm {
             weight: None,
             bias: None,
             eps: 1e-6,
@@ -250,7 +250,7 @@ fn pos_embed_resize_matches_every_target_grid() {
 
 #[test]
 fn preprocessing_sizes_resampling_and_intrinsics_mapping() {
-    use nemosplat_model::preprocess::{input_size, preprocess};
+    use nemosplat_model::streamvggt::preprocess::{input_size, preprocess};
     // StreamVGGT's rounding: 640x480 -> 518x392; 1920x1080 -> 518x294; portrait is cropped.
     assert_eq!(input_size(480, 640, 518, 14), (392, 392, 0), "4:3");
     assert_eq!(input_size(1080, 1920, 518, 14), (294, 294, 0), "16:9");

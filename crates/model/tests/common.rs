@@ -3,7 +3,9 @@
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
 use candle_core::{DType, Device, Tensor};
-use nemosplat_model::config::{CameraHeadConfig, DptConfig, GeometryConfig, TokenizerConfig};
+use nemosplat_model::streamvggt::config::{
+    CameraHeadConfig, DptConfig, GeometryConfig, TokenizerConfig,
+};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 

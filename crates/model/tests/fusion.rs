@@ -1,7 +1,7 @@
 //! The disentangler's confidence-aware logit fusion (paper, Promptable Dynamic Disentangler).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use nemosplat_model::disentangler::{fuse_logits, FusionConfig};
+use nemosplat_model::heads::disentangler::{fuse_logits, FusionConfig};
 
 #[test]
 fn no_prompt_is_p_dyn_and_the_semantic_score_moves_it_both_ways() {
@@ -50,7 +50,7 @@ fn no_prompt_is_p_dyn_and_the_semantic_score_moves_it_both_ways() {
 
 #[test]
 fn boundary_weight_is_largest_at_the_border_and_one_inside() {
-    use nemosplat_model::disentangler::boundary_weight;
+    use nemosplat_model::heads::disentangler::boundary_weight;
     let (h, w) = (40, 60);
     let b = boundary_weight(h, w, 2.0, 0.05);
     assert_eq!(b.len(), h * w, "size");
@@ -70,7 +70,7 @@ fn the_mask_sigmoid_is_exact_and_its_gradient_finite_at_any_logit() {
     use candle_core::{Device, Var};
     let xs = [-300.0f32, -90.0, -20.0, -1.0, 0.0, 0.5, 20.0, 90.0, 300.0];
     let v = Var::new(&xs[..], &Device::Cpu).unwrap();
-    let p = nemosplat_model::disentangler::candle_nn_sigmoid(v.as_tensor()).unwrap();
+    let p = nemosplat_model::nn::ops::sigmoid(v.as_tensor()).unwrap();
     let grads = p.sum_all().unwrap().backward().unwrap();
     let g: Vec<f32> = grads.get(v.as_tensor()).unwrap().to_vec1().unwrap();
     let pv: Vec<f32> = p.to_vec1().unwrap();

@@ -7,8 +7,8 @@ mod common;
 
 use candle_core::{DType, Tensor};
 use common::{cases, check, config, tensors};
-use nemosplat_model::aggregator::positions;
-use nemosplat_model::block::Rope;
+use nemosplat_model::nn::block::Rope;
+use nemosplat_model::streamvggt::aggregator::positions;
 use nemosplat_model::{CachePolicy, CameraStream, Checkpoint, GeometryNet};
 
 fn load(

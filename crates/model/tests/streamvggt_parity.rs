@@ -7,10 +7,10 @@ mod common;
 
 use candle_core::{DType, Tensor};
 use common::{cases, check, config, tensors};
-use nemosplat_model::aggregator::positions;
-use nemosplat_model::block::Rope;
-use nemosplat_model::pose::decode;
-use nemosplat_model::tokenizer::Tokenizer;
+use nemosplat_model::nn::block::Rope;
+use nemosplat_model::streamvggt::aggregator::positions;
+use nemosplat_model::streamvggt::pose::decode;
+use nemosplat_model::streamvggt::tokenizer::Tokenizer;
 use nemosplat_model::{CachePolicy, CameraStream, Checkpoint, GeometryNet};
 
 const TOK: f64 = 1e-5;
@@ -97,9 +97,13 @@ fn batch_cases_match_stage_by_stage_and_end_to_end() {
         )
         .unwrap();
         let rope_g = rope.repeat(s).unwrap();
-        let mask =
-            nemosplat_model::ops::block_causal_mask(s, n, DType::F32, &candle_core::Device::Cpu)
-                .unwrap();
+        let mask = nemosplat_model::nn::ops::block_causal_mask(
+            s,
+            n,
+            DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
         let mut x_in = g("inter.aggregator.tokens_input");
         for i in 0..cfg.depth {
             let want = g(&format!("inter.aggregated_tokens.{i}"));

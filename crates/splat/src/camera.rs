@@ -4,7 +4,7 @@
 //! (j + 0.5, i + 0.5). See `shared/fixtures/raster/README.md`, conventions 2 and 3.
 
 use crate::error::{Result, SplatError};
-use crate::real::{cast4, invert4, Mat4, Real};
+use crate::scalar::{cast4, invert4, Mat4, Real};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 

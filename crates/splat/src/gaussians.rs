@@ -2,7 +2,7 @@
 //! form, the way they are trained and saved (INRIA `GaussianModel`, gsplat).
 
 use crate::error::{Result, SplatError};
-use crate::real::Real;
+use crate::scalar::Real;
 
 /// Highest SH degree supported (gsplat supports 0 to 4).
 pub const MAX_SH_DEGREE: usize = 4;

@@ -6,7 +6,7 @@ use crate::camera::Camera;
 use crate::error::{Result, SplatError};
 use crate::gaussians::{sigmoid, Gaussians};
 use crate::quat;
-use crate::real::{invert4, matmul3, matvec3, transpose3, Mat3, Mat4, Real};
+use crate::scalar::{invert4, matmul3, matvec3, transpose3, Mat3, Mat4, Real};
 use crate::sh::{sh_to_color, sh_to_color_backward};
 use serde::{Deserialize, Serialize};
 

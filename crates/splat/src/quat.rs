@@ -6,7 +6,7 @@
 //! `xyzw` is scalar-last (VGGT's pose encoding, TUM files, AnySplat). Matrices are row-major
 //! `[[r00, r01, r02], ...]` acting on column vectors.
 
-use crate::real::{Mat3, Real};
+use crate::scalar::{Mat3, Real};
 
 /// Rotation matrix of a unit quaternion `(w, x, y, z)`: gsplat's `_quat_to_rotmat`, the
 /// formula the rasterizer's gradients are written for.
@@ -213,8 +213,8 @@ mod tests {
     fn rotations_are_orthonormal_and_proper() {
         for q in cases() {
             let r = rotmat_from_unit_wxyz(q);
-            let rt = crate::real::transpose3(&r);
-            let p = crate::real::matmul3(&r, &rt);
+            let rt = crate::scalar::transpose3(&r);
+            let p = crate::scalar::matmul3(&r, &rt);
             assert!(
                 close(
                     &p,

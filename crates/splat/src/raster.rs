@@ -12,7 +12,7 @@
 //! set with identical results.
 
 use crate::project::{Projected, ALPHA_THRESHOLD};
-use crate::real::Real;
+use crate::scalar::Real;
 use rayon::prelude::*;
 
 /// gsplat's cap on alpha.

@@ -8,10 +8,10 @@ use crate::error::Result;
 use crate::gaussians::Gaussians;
 use crate::project::{project_all, CamCtx, ScreenGrad};
 use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
-use crate::real::Real;
 use crate::render::{
     fold_cotangents, params_backward, Cotangents, Gradients, Render, RenderSettings,
 };
+use crate::scalar::Real;
 
 /// Forward images of the reference renderer (same layout as [`Render`]).
 #[derive(Clone, Debug)]

@@ -9,7 +9,7 @@ use crate::project::{
     ParamGradOut, Projected, RasterizeMode, ScreenGrad,
 };
 use crate::raster::{bin_tiles, rasterize_backward, rasterize_forward, RasterOut, TileBins};
-use crate::real::{Mat4, Real};
+use crate::scalar::{Mat4, Real};
 use rayon::prelude::*;
 
 /// gsplat's default tile size.

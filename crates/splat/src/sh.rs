@@ -5,7 +5,7 @@
 //! forward pass and with forward-mode dual numbers ([`Dual3`]) for the gradient with respect to the
 //! view direction, so the derivative can never drift from the function.
 
-use crate::real::Real;
+use crate::scalar::Real;
 use std::ops::{Add, Mul, Sub};
 
 /// The degree-0 basis constant `1 / (2 sqrt(pi))`: a DC coefficient `f` gives colour

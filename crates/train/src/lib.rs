@@ -11,11 +11,11 @@
 //! What it does not do: inference (`nemosplat-pipeline`), or the test-time refinement, which
 //! optimises one scene rather than the network (`nemosplat_pipeline::refinement`).
 
-pub mod data;
+pub mod clips;
 pub mod losses;
+pub mod objective;
 pub mod optim;
 pub mod params;
-pub mod step;
 pub mod trainer;
 
 /// Errors of the training library.

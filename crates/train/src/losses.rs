@@ -256,7 +256,7 @@ pub fn l_dyn(prob: &Tensor, target: &Tensor, pos_weight_max: f64) -> Result<Tens
 }
 
 /// `L_wat = W_bound ⊙ BCE(M_wat, M*_wat) + 0.5 Dice(M_wat, M*_wat)`. `prob, target: [S, H, W]`;
-/// `w_bound: [H, W]` (see `nemosplat_model::disentangler::boundary_weight`), broadcast over
+/// `w_bound: [H, W]` (see `nemosplat_model::heads::disentangler::boundary_weight`), broadcast over
 /// frames; the weighted BCE is a mean over pixels.
 pub fn l_wat(prob: &Tensor, target: &Tensor, w_bound: &Tensor) -> Result<Tensor> {
     let b = bce_elementwise(prob, target)?;

@@ -4,16 +4,16 @@
 //! a loss-curve PNG, and the exported model (LoRA merged into the backbone, f16 or f32) that
 //! `nemosplat reconstruct --model` loads.
 
-use crate::data::{draw, ClipConfig, TrainSequence};
+use crate::clips::{draw, ClipConfig, TrainSequence};
 use crate::losses::LossWeights;
+use crate::objective::{clip_loss, teacher_targets, Objective, Stage};
 use crate::optim::{learning_rate, AdamW, AdamWConfig};
 use crate::params::{merge_adapters, ParamStore, Trainable};
-use crate::step::{clip_loss, teacher_targets, Objective, Stage};
 use crate::{Result, TrainError};
 use candle_core::{DType, Device, Tensor, Var};
 use nemosplat_model::checkpoint::{Checkpoint, RandomInit, Source};
 use nemosplat_model::lora::{adapted_keys, attach, attach_vars, LoraConfig};
-use nemosplat_model::nemosplat::{NemoSplatConfig, NemoSplatNet, WaterModel};
+use nemosplat_model::net::{NemoSplatConfig, NemoSplatNet, WaterModel};
 use nemosplat_model::text::TextEncoder;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -292,7 +292,7 @@ impl Trainer {
                 (h, w)
             )));
         }
-        let wb = nemosplat_model::disentangler::boundary_weight(
+        let wb = nemosplat_model::heads::disentangler::boundary_weight(
             h,
             w,
             config.boundary_lambda,
@@ -480,7 +480,7 @@ impl Trainer {
         &mut self,
         plan: &StagePlan,
     ) -> Result<(
-        crate::step::StepLoss,
+        crate::objective::StepLoss,
         candle_core::backprop::GradStore,
         String,
     )> {

@@ -7,7 +7,7 @@
 
 use nemosplat_data::{synthesise, Overwrite, Preset, SynthConfig};
 use nemosplat_model::text::MiniLm;
-use nemosplat_train::step::Stage;
+use nemosplat_train::objective::Stage;
 use nemosplat_train::trainer::{StagePlan, StepRecord, TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -290,7 +290,7 @@ fn baked_water_trains_without_a_media_head() {
     let enc = text();
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(&[(Stage::Full, 1)]);
-    cfg.water = nemosplat_model::nemosplat::WaterModel::Baked;
+    cfg.water = nemosplat_model::net::WaterModel::Baked;
     let mut tr = Trainer::new(cfg, seqs, dir.path(), &enc, false).unwrap();
     assert!(
         !tr.store

@@ -561,11 +561,12 @@ pub struct SynthReport {
     pub render_s: f64,
     pub write_s: f64,
     pub total_s: f64,
-    /// PSNR of restoring the frames with the true depth and medium against the clean `J`, on
-    /// pixels whose transmission is above the clamp in every channel, from the 8-bit files and
-    /// from the float images before quantisation.
-    pub restore_psnr_8bit: f64,
-    pub restore_psnr_float: f64,
+    /// Restoring the frames with the true depth and medium against the clean `J`, on pixels
+    /// whose transmission is above the clamp in every channel, from the 8-bit files and from the
+    /// float images before quantisation: (sum of squared errors, values), what
+    /// `nemosplat_eval::image::psnr_of_se` turns into a PSNR (this crate computes no metric).
+    pub restore_se_8bit: (f64, usize),
+    pub restore_se_float: (f64, usize),
     /// Share of pixels scored by the restoration check.
     pub restore_coverage: f64,
     /// Mean share of dynamic and of water pixels.
@@ -606,9 +607,6 @@ impl RestoreAcc {
             }
         }
         Ok(())
-    }
-    fn psnr(se: f64, n: usize) -> f64 {
-        nemosplat_eval::image::psnr_of_se((se, 3 * n))
     }
 }
 
@@ -723,8 +721,8 @@ pub fn synthesise(
         render_s,
         write_s,
         total_s: t0.elapsed().as_secs_f64(),
-        restore_psnr_8bit: RestoreAcc::psnr(acc.se8, acc.n),
-        restore_psnr_float: RestoreAcc::psnr(acc.sef, acc.n),
+        restore_se_8bit: (acc.se8, 3 * acc.n),
+        restore_se_float: (acc.sef, 3 * acc.n),
         restore_coverage: acc.n as f64 / acc.total.max(1) as f64,
         dynamic_fraction: dyn_frac / frames,
         water_fraction: water_frac / frames,

@@ -9,11 +9,11 @@
 //! batch-causal head exactly. We default to `PerIteration`: the same frames give the same cameras
 //! whether they arrive live or all at once.
 
-use crate::aggregator::CachePolicy;
-use crate::block::{layer_norm, linear, Block, KvCache};
 use crate::checkpoint::Vb;
-use crate::config::GeometryConfig;
-use crate::ops::{block_causal_mask, LayerNorm, Linear, Mlp};
+use crate::nn::block::{layer_norm, linear, Block, KvCache};
+use crate::nn::ops::{block_causal_mask, LayerNorm, Linear, Mlp};
+use crate::streamvggt::aggregator::CachePolicy;
+use crate::streamvggt::config::GeometryConfig;
 use crate::Result;
 use candle_core::{Tensor, D};
 

@@ -6,14 +6,14 @@
 //! `camera_head.`, `depth_head.`), then `gaussian_param_head.` (AnySplat's head, whose
 //! checkpoint names it `encoder.gaussian_param_head.`), `disentangler.` and `media_head.`.
 
-use crate::aggregator::CachePolicy;
-use crate::camera_head::CameraStream;
 use crate::checkpoint::{Source, Vb};
-use crate::config::GeometryConfig;
-use crate::disentangler::{Disentangler, DisentanglerConfig, FusionConfig};
-use crate::gaussian_head::{GaussianHead, GaussianHeadConfig};
-use crate::geometry::{GeometryNet, GeometryStream};
-use crate::media_head::{MediaHead, MediaHeadConfig};
+use crate::heads::disentangler::{Disentangler, DisentanglerConfig, FusionConfig};
+use crate::heads::gaussian_head::{GaussianHead, GaussianHeadConfig};
+use crate::heads::media_head::{MediaHead, MediaHeadConfig};
+use crate::streamvggt::aggregator::CachePolicy;
+use crate::streamvggt::camera_head::CameraStream;
+use crate::streamvggt::config::GeometryConfig;
+use crate::streamvggt::geometry::{GeometryNet, GeometryStream};
 use crate::{ModelError, Result};
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -133,13 +133,13 @@ pub struct NemoSplatNet {
 #[derive(Clone, Debug)]
 pub struct ClipOutput {
     /// Pose iterations `[B, S, 9]`, depth `[B, S, H, W, 1]`, confidence `[B, S, H, W]`.
-    pub geometry: crate::geometry::GeometryOutput,
+    pub geometry: crate::streamvggt::geometry::GeometryOutput,
     /// Raw Gaussian channels `[B, S, C, H, W]` (when asked for).
     pub raw_gaussians: Option<Tensor>,
     /// `P_dyn`, water `[B*S, H, W]`, unit embeddings `[B*S, E, H, W]` (when asked for).
-    pub disentangler: Option<crate::disentangler::DisentanglerOutput>,
+    pub disentangler: Option<crate::heads::disentangler::DisentanglerOutput>,
     /// `beta_d`, `beta_b: [B*S, H, W, 3]`, `b_inf: [B*S, 3]` (when asked for).
-    pub media: Option<crate::media_head::MediaOutput>,
+    pub media: Option<crate::heads::media_head::MediaOutput>,
 }
 
 /// Which heads [`NemoSplatNet::forward_clip`] runs besides the geometry estimator (a training
@@ -281,7 +281,7 @@ impl NemoSplatNet {
             None => None,
         };
         let dynamic_prob =
-            crate::disentangler::fuse_logits(&p_dyn, p_sem.as_deref(), &self.config.fusion);
+            crate::heads::disentangler::fuse_logits(&p_dyn, p_sem.as_deref(), &self.config.fusion);
         let prompt_maps = p_sem.map(|s| (p_dyn, s));
         let pe = vec1(g.pose_enc()?)?;
         let pose_enc: [f32; 9] = pe

@@ -3,7 +3,7 @@
 //! pre-transposed weights, LayerNorm, softmax, multi-head attention, GELU (erf) MLPs.
 
 use crate::Result;
-use candle_core::{DType, Tensor, D};
+use candle_core::{DType, Tensor, Var, D};
 
 /// `x @ w^T + b` with `w: [out, in]` stored transposed (`wt: [in, out]`, contiguous) because
 /// candle multiplies faster by a contiguous right-hand side.
@@ -11,8 +11,8 @@ use candle_core::{DType, Tensor, D};
 pub struct Linear {
     pub wt: Tensor,
     pub bias: Option<Tensor>,
-    /// A low-rank adapter added to the output (see [`crate::lora`]).
-    pub lora: Option<crate::lora::Lora>,
+    /// A low-rank adapter added to the output ([`Lora`]; `lora::attach` adds them).
+    pub lora: Option<Lora>,
 }
 
 impl Linear {
@@ -70,6 +70,28 @@ impl Linear {
             v.push(b);
         }
         v
+    }
+}
+
+/// The low-rank adapter of one linear layer (LoRA, Hu et al. 2021): `(alpha / r) B A x`.
+#[derive(Clone, Debug)]
+pub struct Lora {
+    pub a: Var,
+    pub b: Var,
+    pub scale: f64,
+}
+
+impl Lora {
+    /// `(alpha / r) (x A^T) B^T` for `x: [..., in]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let input = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let h = x.reshape((rows, input))?.matmul(&self.a.as_tensor().t()?)?;
+        let y = (h.matmul(&self.b.as_tensor().t()?)? * self.scale)?;
+        let mut shape = dims[..dims.len() - 1].to_vec();
+        shape.push(self.b.dim(0)?);
+        Ok(y.reshape(shape)?)
     }
 }
 
@@ -161,4 +183,12 @@ impl Mlp {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
     }
+}
+
+/// Differentiable sigmoid composed as `(tanh(x / 2) + 1) / 2` (candle's fused op lacks a
+/// backward on some paths). Stable for any logit: the form `1 / (1 + e^-x)` gives a NaN
+/// gradient (inf / inf) once a logit passes about -88, which a mask head trained with a large
+/// learning rate reaches.
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    Ok((((x * 0.5)?.tanh()? + 1.0)? * 0.5)?)
 }

@@ -1,11 +1,11 @@
 //! The geometry estimator as one network: aggregator, camera head and DPT depth head, loaded
 //! from a StreamVGGT-named checkpoint, run in batch (all frames, causal) or streaming mode.
 
-use crate::aggregator::{Aggregator, AggregatorStream, CachePolicy};
-use crate::camera_head::{CameraHead, CameraHeadStream, CameraStream};
 use crate::checkpoint::{Checkpoint, Source, Vb};
-use crate::config::GeometryConfig;
-use crate::dpt::DptHead;
+use crate::streamvggt::aggregator::{Aggregator, AggregatorStream, CachePolicy};
+use crate::streamvggt::camera_head::{CameraHead, CameraHeadStream, CameraStream};
+use crate::streamvggt::config::GeometryConfig;
+use crate::streamvggt::dpt::DptHead;
 use crate::{ModelError, Result};
 use candle_core::{DType, Device, Tensor};
 use nemosplat_splat::ShapeError;

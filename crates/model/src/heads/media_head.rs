@@ -6,10 +6,10 @@
 //! light `B_inf` (sigmoid, in [0, 1]). The water mask constrains `B_inf` through `L_Binf` at
 //! training time.
 
-use crate::block::linear;
 use crate::checkpoint::Vb;
-use crate::dpt::{DptHead, DptSpec};
-use crate::ops::Mlp;
+use crate::nn::block::linear;
+use crate::nn::ops::Mlp;
+use crate::streamvggt::dpt::{DptHead, DptSpec};
 use crate::Result;
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -82,7 +82,7 @@ impl MediaHead {
             .ok_or_else(|| crate::ModelError::Invalid("no token layer".into()))?;
         let (b, s, _, d) = last.dims4()?;
         let cam = last.narrow(2, 0, 1)?.reshape((b * s, d))?;
-        let b_inf = crate::disentangler::candle_nn_sigmoid(&self.binf.forward(&cam)?)?;
+        let b_inf = crate::nn::ops::sigmoid(&self.binf.forward(&cam)?)?;
         Ok(MediaOutput {
             beta_d: betas.narrow(3, 0, 3)?.contiguous()?,
             beta_b: betas.narrow(3, 3, 3)?.contiguous()?,

@@ -5,11 +5,11 @@
 //! projections and after the final upsample, and `depth = exp`, `conf = 1 + exp`.
 //! The residual units reproduce the reference's in-place ReLU: `RCU(x) = ... + relu(x)`.
 
-use crate::block::layer_norm;
 use crate::checkpoint::Vb;
-use crate::config::GeometryConfig;
-use crate::interp::bilinear_resize;
-use crate::ops::LayerNorm;
+use crate::nn::block::layer_norm;
+use crate::nn::interp::bilinear_resize;
+use crate::nn::ops::LayerNorm;
+use crate::streamvggt::config::GeometryConfig;
 use crate::Result;
 use candle_core::Tensor;
 

@@ -10,11 +10,11 @@
 //! of recent frames, so memory is constant in sequence length (and results then differ from the
 //! unbounded run once frames leave the window).
 
-use crate::block::{Block, KvCache, Rope};
 use crate::checkpoint::Vb;
-use crate::config::GeometryConfig;
-use crate::ops::block_causal_mask;
-use crate::tokenizer::Tokenizer;
+use crate::nn::block::{Block, KvCache, Rope};
+use crate::nn::ops::block_causal_mask;
+use crate::streamvggt::config::GeometryConfig;
+use crate::streamvggt::tokenizer::Tokenizer;
 use crate::{ModelError, Result};
 use candle_core::Tensor;
 use nemosplat_splat::ShapeError;

@@ -3,7 +3,7 @@
 //! sections 1-3), and the key/value cache the streaming aggregator attends to.
 
 use crate::checkpoint::Vb;
-use crate::ops::{sdpa, LayerNorm, Linear, Mlp};
+use crate::nn::ops::{sdpa, LayerNorm, Linear, Mlp};
 use crate::Result;
 use candle_core::{Tensor, D};
 

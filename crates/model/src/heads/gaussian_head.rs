@@ -6,7 +6,7 @@
 //! Activation, unprojection and voxel fusion are in `nemosplat-scene`.
 
 use crate::checkpoint::Vb;
-use crate::dpt::{DptHead, DptSpec};
+use crate::streamvggt::dpt::{DptHead, DptSpec};
 use crate::{ModelError, Result};
 use candle_core::Tensor;
 use nemosplat_splat::ShapeError;

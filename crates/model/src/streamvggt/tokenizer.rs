@@ -5,11 +5,11 @@
 //! antialiased bicubic unless the grid is the trained square one), registers inserted after the
 //! position embedding, blocks (LayerNorm eps 1e-6), final norm, patch tokens only.
 
-use crate::block::{layer_norm, Block};
 use crate::checkpoint::Vb;
-use crate::config::GeometryConfig;
-use crate::interp;
-use crate::ops::LayerNorm;
+use crate::nn::block::{layer_norm, Block};
+use crate::nn::interp;
+use crate::nn::ops::LayerNorm;
+use crate::streamvggt::config::GeometryConfig;
 use crate::{ModelError, Result};
 use candle_core::{Tensor, D};
 use nemosplat_splat::ShapeError;

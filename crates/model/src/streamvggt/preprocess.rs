@@ -1,14 +1,14 @@
 //! Input preprocessing as StreamVGGT's `load_and_preprocess_images(mode="crop")`: resize to the
 //! model width (518 for `full`) with the height scaled by the same factor and rounded (Python's
 //! round half to even) to a multiple of 14, bicubic with antialiasing (PIL's `BICUBIC` filter,
-//! the kernel of [`crate::interp::bicubic_antialias`]), then centre-crop the height to the width
+//! the kernel of [`crate::nn::interp::bicubic_antialias`]), then centre-crop the height to the width
 //! when taller. ImageNet normalisation happens inside the model. The mapping back to the
 //! original pixels ([`Preprocessed::intrinsics_in_original`]) undoes scale and crop.
 //!
 //! PIL resizes 8-bit images with fixed-point weights and rounds after each pass; this works in
 //! float, so pixels can differ from PIL's by about one 8-bit level.
 
-use crate::interp::{bicubic_antialias, matrix, resize};
+use crate::nn::interp::{bicubic_antialias, matrix, resize};
 use crate::{ModelError, Result};
 use candle_core::{DType, Device, Tensor};
 use nemosplat_splat::ShapeError;
@@ -28,7 +28,12 @@ pub struct Preprocessed {
 impl Preprocessed {
     /// `[fx, fy, cx, cy]` of model-input pixels in original pixels.
     pub fn intrinsics_in_original(&self, k: [f64; 4]) -> [f64; 4] {
-        crate::pose::intrinsics_in_original(k, self.scale.0, self.scale.1, self.crop_top as f64)
+        crate::streamvggt::pose::intrinsics_in_original(
+            k,
+            self.scale.0,
+            self.scale.1,
+            self.crop_top as f64,
+        )
     }
 }
 

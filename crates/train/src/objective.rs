@@ -15,11 +15,11 @@
 //! own at full opacity minus water, every second pixel, rendered at half resolution (what two
 //! CPU cores afford), degree-0 colour.
 
-use crate::data::Clip;
+use crate::clips::Clip;
 use crate::losses::*;
 use crate::{Result, TrainError};
 use candle_core::{DType, Device, Tensor};
-use nemosplat_model::nemosplat::{ClipOutput, Heads, NemoSplatNet};
+use nemosplat_model::net::{ClipOutput, Heads, NemoSplatNet};
 use nemosplat_splat::autograd::rasterize;
 use nemosplat_splat::RenderSettings;
 use serde::{Deserialize, Serialize};
@@ -243,6 +243,77 @@ pub fn teacher_targets(
     })
 }
 
+/// Camera rays `[hh * wh, 3]` (z = 1) of the half grid at full-resolution pixel `(2x, 2y)` of
+/// intrinsics `k = [fx, fy, cx, cy]`, no half-pixel offset (AnySplat's unprojection: the same
+/// points as `scene::unproject` with `PixelCentre::Integer` at the half grid and `k / 2`).
+pub fn half_grid_rays(k: [f32; 4], hh: usize, wh: usize) -> Result<Tensor> {
+    let mut rays = Vec::with_capacity(3 * hh * wh);
+    for y in 0..hh {
+        for x in 0..wh {
+            rays.push(((2 * x) as f32 - k[2]) / k[0]);
+            rays.push(((2 * y) as f32 - k[3]) / k[1]);
+            rays.push(1.0);
+        }
+    }
+    Ok(Tensor::from_vec(rays, (hh * wh, 3), &Device::Cpu)?)
+}
+
+/// One frame's Gaussians as differentiable tensors, in the rasterizer's layout.
+#[derive(Clone, Debug)]
+pub struct FrameGaussians {
+    /// `[N, 3]` in the first camera's frame.
+    pub means: Tensor,
+    /// `[N, 4]` unit, `(w, x, y, z)`.
+    pub quats_wxyz: Tensor,
+    /// `[N, 3]`.
+    pub log_scales: Tensor,
+    /// `[N]` in (0, 1) (the training renders multiply them by the partition's keep weights).
+    pub opacities: Tensor,
+    /// `[N, 1, 3]` degree-0 colour.
+    pub sh_dc: Tensor,
+}
+
+/// AnySplat's unprojection and activation on tensors (what `scene::unproject` and
+/// `GaussianSet::activate` do on slices at inference; `tests/activation_parity.rs` holds the two
+/// equal): `raw: [N, C]` Gaussian-head channels, `depth: [N, 1]`, `rays: [N, 3]`,
+/// `cam_from_first` = `[R | t]` of this frame. Opacity exponent 0 (inference's), scales
+/// `min(0.001 softplus, 0.3)` as logs, colour the degree-0 coefficient (SH mask 1).
+pub fn frame_gaussians(
+    raw: &Tensor,
+    depth: &Tensor,
+    rays: &Tensor,
+    cam_from_first: &[[f32; 4]; 4],
+) -> Result<FrameGaussians> {
+    let dev = Device::Cpu;
+    let c = raw.dim(1)?;
+    let k_sh = (c - 8) / 3; // SH coefficients per channel
+    let p_cam = rays.broadcast_mul(depth)?;
+    // p_first = R^T (p_cam - t) with cam_j_from_first = [R | t].
+    let m = cam_from_first;
+    let r = Tensor::from_vec(
+        (0..3)
+            .flat_map(|a| (0..3).map(move |b| m[a][b]))
+            .collect::<Vec<f32>>(),
+        (3, 3),
+        &dev,
+    )?;
+    let t = Tensor::from_vec(vec![m[0][3], m[1][3], m[2][3]], (1, 3), &dev)?;
+    let q = raw.narrow(1, 4, 4)?; // xyzw
+    let qn = (q.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-8)?;
+    let q = q.broadcast_div(&qn)?;
+    let softplus = nemosplat_model::heads::media_head::softplus(&raw.narrow(1, 1, 3)?)?;
+    let dc: Vec<Tensor> = (0..3)
+        .map(|ch| raw.narrow(1, 8 + ch * k_sh, 1))
+        .collect::<candle_core::Result<_>>()?;
+    Ok(FrameGaussians {
+        means: p_cam.broadcast_sub(&t)?.matmul(&r)?,
+        quats_wxyz: Tensor::cat(&[q.narrow(1, 3, 1)?, q.narrow(1, 0, 3)?], 1)?,
+        log_scales: (softplus * 0.001)?.clamp(1e-7, 0.3)?.log()?,
+        opacities: nemosplat_model::nn::ops::sigmoid(&raw.narrow(1, 0, 1)?.squeeze(1)?)?,
+        sh_dc: Tensor::cat(&dc, 1)?.unsqueeze(1)?,
+    })
+}
+
 /// `L_phys-render`, `L_dc` and the water terms for every frame of the clip.
 fn render_terms(
     out: &ClipOutput,
@@ -274,53 +345,20 @@ fn render_terms(
     let p_wat = half(&dis.water_prob)?.detach();
     let k = clip.k;
     let dev = Device::Cpu;
-    // Camera rays of the half grid at full-resolution pixel (2x, 2y), no half-pixel offset
-    // (AnySplat's unprojection).
-    let mut rays = Vec::with_capacity(3 * hh * wh);
-    for y in 0..hh {
-        for x in 0..wh {
-            rays.push(((2 * x) as f32 - k[2]) / k[0]);
-            rays.push(((2 * y) as f32 - k[3]) / k[1]);
-            rays.push(1.0);
-        }
-    }
-    let rays = Tensor::from_vec(rays, (hh * wh, 3), &dev)?;
-    let k_sh = (c - 8) / 3; // SH coefficients per channel
+    let rays = half_grid_rays(k, hh, wh)?;
     let mut means = Vec::with_capacity(s);
     let mut quats = Vec::with_capacity(s);
     let mut log_scales = Vec::with_capacity(s);
     let mut opac_p = Vec::with_capacity(s);
     let mut sh = Vec::with_capacity(s);
     for j in 0..s {
-        let g = raw.get(j)?; // [N, C]
         let d = d_half.get(j)?.reshape((hh * wh, 1))?;
-        let p_cam = rays.broadcast_mul(&d)?;
-        // p_first = R^T (p_cam - t) with cam_j_from_first = [R | t].
-        let m = clip.cam_from_first[j];
-        let r = Tensor::from_vec(
-            (0..3)
-                .flat_map(|a| (0..3).map(move |b| m[a][b]))
-                .collect::<Vec<f32>>(),
-            (3, 3),
-            &dev,
-        )?;
-        let t = Tensor::from_vec(vec![m[0][3], m[1][3], m[2][3]], (1, 3), &dev)?;
-        means.push(p_cam.broadcast_sub(&t)?.matmul(&r)?);
-        let q = g.narrow(1, 4, 4)?; // xyzw
-        let qn = (q.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-8)?;
-        let q = q.broadcast_div(&qn)?;
-        quats.push(Tensor::cat(&[q.narrow(1, 3, 1)?, q.narrow(1, 0, 3)?], 1)?);
-        let sc = g.narrow(1, 1, 3)?;
-        let softplus = nemosplat_model::media_head::softplus(&sc)?;
-        log_scales.push((softplus * 0.001)?.clamp(1e-7, 0.3)?.log()?);
-        opac_p.push(nemosplat_model::disentangler::candle_nn_sigmoid(
-            &g.narrow(1, 0, 1)?.squeeze(1)?,
-        )?);
-        // Degree-0 colour: the first coefficient of each channel (SH mask 1).
-        let dc: Vec<Tensor> = (0..3)
-            .map(|ch| g.narrow(1, 8 + ch * k_sh, 1))
-            .collect::<candle_core::Result<_>>()?;
-        sh.push(Tensor::cat(&dc, 1)?.unsqueeze(1)?);
+        let g = frame_gaussians(&raw.get(j)?, &d, &rays, &clip.cam_from_first[j])?;
+        means.push(g.means);
+        quats.push(g.quats_wxyz);
+        log_scales.push(g.log_scales);
+        opac_p.push(g.opacities);
+        sh.push(g.sh_dc);
     }
     let means_all = Tensor::cat(&means, 0)?;
     let quats_all = Tensor::cat(&quats, 0)?;

@@ -9,7 +9,7 @@
 //! (the cosine mapped to [0, 1]); without a prompt the output is `P_dyn` itself.
 
 use crate::checkpoint::Vb;
-use crate::dpt::{Conv, DptHead, DptSpec};
+use crate::streamvggt::dpt::{Conv, DptHead, DptSpec};
 use crate::Result;
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -140,8 +140,8 @@ impl Disentangler {
         }
         let x = (x + c)?;
         let logits = self.mask_b.forward(&self.mask_a.forward(&x)?.relu()?)?;
-        let dynamic_prob = candle_nn_sigmoid(&logits.narrow(1, 0, 1)?.squeeze(1)?)?;
-        let water_prob = candle_nn_sigmoid(&logits.narrow(1, 1, 1)?.squeeze(1)?)?;
+        let dynamic_prob = crate::nn::ops::sigmoid(&logits.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let water_prob = crate::nn::ops::sigmoid(&logits.narrow(1, 1, 1)?.squeeze(1)?)?;
         let e = self.embed.forward(&x)?;
         let norm = (e.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
         Ok(DisentanglerOutput {
@@ -159,14 +159,6 @@ impl Disentangler {
         let cos = embedding.broadcast_mul(&t)?.sum(1)?;
         Ok(((cos + 1.0)? * 0.5)?)
     }
-}
-
-/// Differentiable sigmoid composed as `(tanh(x / 2) + 1) / 2` (candle's fused op lacks a
-/// backward on some paths). Stable for any logit: the form `1 / (1 + e^-x)` gives a NaN
-/// gradient (inf / inf) once a logit passes about -88, which a mask head trained with a large
-/// learning rate reaches.
-pub fn candle_nn_sigmoid(x: &Tensor) -> Result<Tensor> {
-    Ok((((x * 0.5)?.tanh()? + 1.0)? * 0.5)?)
 }
 
 /// The water loss's boundary-proximity weight `W_bound` (paper, Promptable Dynamic

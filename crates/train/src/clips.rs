@@ -1,5 +1,5 @@
 //! Training clips from sequences in the dataset format (docs/DATASET.md), at the network's
-//! input size: images preprocessed exactly as at inference (`nemosplat_model::preprocess`), the
+//! input size: images preprocessed exactly as at inference (`nemosplat_model::streamvggt::preprocess`), the
 //! maps (depth, masks, classes) sampled at the input pixels' centres (nearest: no blending of a
 //! fish's depth with the seabed's).
 //!
@@ -112,7 +112,8 @@ impl TrainSequence {
             )));
         }
         let (w0, h0) = (seq.meta.width, seq.meta.height);
-        let (h_res, h, crop) = nemosplat_model::preprocess::input_size(h0, w0, target, patch);
+        let (h_res, h, crop) =
+            nemosplat_model::streamvggt::preprocess::input_size(h0, w0, target, patch);
         let w = target;
         let (sx, sy) = (w as f64 / w0 as f64, h_res as f64 / h0 as f64);
         // Nearest source pixel of each input pixel centre.
@@ -153,7 +154,7 @@ impl TrainSequence {
         };
         for i in 0..seq.len() {
             let rgb = seq.rgb(Layer::Images, i).map_err(de)?;
-            let (x, _) = nemosplat_model::preprocess::preprocess(
+            let (x, _) = nemosplat_model::streamvggt::preprocess::preprocess(
                 &[&rgb.data],
                 h0,
                 w0,
@@ -294,7 +295,7 @@ impl TrainSequence {
                 }
             }
             let m3 = [m[0], m[1], m[2]];
-            enc.extend_from_slice(&nemosplat_model::pose::encode(
+            enc.extend_from_slice(&nemosplat_model::streamvggt::pose::encode(
                 &m3, self.k[0], self.k[1], h, w,
             ));
             cam_from_first.push(m.map(|row| row.map(|v| v as f32)));
