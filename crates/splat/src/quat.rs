@@ -12,26 +12,9 @@ use crate::scalar::{Mat3, Real};
 /// formula the rasterizer's gradients are written for.
 #[inline(always)]
 pub fn rotmat_from_unit_wxyz<T: Real>(q: [T; 4]) -> Mat3<T> {
-    let [w, x, y, z] = q;
-    let one = T::one();
-    let two = T::c(2.0);
-    [
-        [
-            one - two * (y * y + z * z),
-            two * (x * y - w * z),
-            two * (x * z + w * y),
-        ],
-        [
-            two * (x * y + w * z),
-            one - two * (x * x + z * z),
-            two * (y * z - w * x),
-        ],
-        [
-            two * (x * z - w * y),
-            two * (y * z + w * x),
-            one - two * (x * x + y * y),
-        ],
-    ]
+    // gsplat's `2 (x y - w z)` and friends are `s (x y - z w)` at s = 2, to the bit (products
+    // commute exactly).
+    rotmat_from_xyzw_with_s(xyzw_from_wxyz(q), T::c(2.0))
 }
 
 /// `q / |q|` and `|q|`, the norm floored at 1e-12 (gsplat's `F.normalize`).
