@@ -157,10 +157,8 @@ fn spill_dir() -> Result<std::sync::Arc<SpillDir>> {
 
 /// The camera the network predicted for a frame, at the network's and at the frame's size.
 struct FrameCamera {
-    /// `cam_from_world` (rigid, last row 0 0 0 1).
-    cam_from_world: Mat4,
-    /// Intrinsics at the network's size.
-    k_net: [f32; 4],
+    /// The camera of the network's input (its size and intrinsics, the frame's pose).
+    net: Camera<f64>,
     /// Intrinsics at the original frame size.
     k_frame: Intrinsics,
 }
@@ -184,8 +182,7 @@ impl FrameCamera {
         let cam = decode(&enc, h, w);
         let k0 = info.intrinsics_in_original(cam.k());
         FrameCamera {
-            cam_from_world: cam.cam_from_world,
-            k_net: cam.k().map(|v| v as f32),
+            net: cam,
             k_frame: Intrinsics {
                 fx: k0[0],
                 fy: k0[1],
@@ -195,15 +192,25 @@ impl FrameCamera {
         }
     }
 
+    /// Intrinsics at the network's size, as unprojection takes them.
+    fn k_net(&self) -> [f32; 4] {
+        self.net.k().map(|v| v as f32)
+    }
+
+    /// `cam_from_world` (rigid, last row 0 0 0 1).
+    fn cam_from_world(&self) -> Mat4 {
+        self.net.cam_from_world
+    }
+
     /// `cam_from_world` as the `[3, 4]` f32 rows unprojection takes.
     fn pose3(&self) -> [[f32; 4]; 3] {
-        [0, 1, 2].map(|r| self.cam_from_world[r].map(|v| v as f32))
+        self.net.cast::<f32>().cam_from_world_3x4()
     }
 
     /// The rasterizer's camera at the frame's size (gsplat's near and far).
     fn camera(&self, width: usize, height: usize) -> Camera<f32> {
         let k = &self.k_frame;
-        Camera::from_parts(width, height, [k.fx, k.fy, k.cx, k.cy], self.cam_from_world)
+        Camera::from_parts(width, height, k.to_array(), self.net.cam_from_world)
     }
 }
 
@@ -373,7 +380,7 @@ impl Streaming<'_> {
             &out.depth,
             w,
             h,
-            cam.k_net,
+            cam.k_net(),
             &cam.pose3(),
             PixelCentre::Integer,
         )?;
@@ -428,7 +435,7 @@ impl Streaming<'_> {
         self.frames.push(FramePrediction {
             name: f.name.clone(),
             stamp: f.stamp,
-            cam_from_world: cam.cam_from_world,
+            cam_from_world: cam.cam_from_world(),
             intrinsics: cam.k_frame,
             b_inf,
             maps: store,

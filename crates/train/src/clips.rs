@@ -15,6 +15,7 @@
 use crate::{Result, TrainError};
 use candle_core::{Device, Tensor};
 use nemosplat_data::{Layer, MaskKind, Sequence};
+use nemosplat_splat::Camera;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -84,10 +85,9 @@ pub struct Clip {
     pub classes: Tensor,
     /// `[S, 9]` pose encodings relative to frame 0 (normalised translation).
     pub pose_enc: Tensor,
-    /// `cam_i_from_cam_0` (normalised translation), row-major 4x4 per frame.
-    pub cam_from_first: Vec<[[f32; 4]; 4]>,
-    /// `[fx, fy, cx, cy]` at the input size.
-    pub k: [f32; 4],
+    /// Per frame, the camera at the input size whose `cam_from_world` is `cam_i_from_cam_0`
+    /// (normalised translation: the first camera is the world).
+    pub cameras: Vec<Camera<f32>>,
     /// The depth unit the clip was divided by.
     pub scale: f32,
     /// Which sequence and frames (for the log).
@@ -279,7 +279,7 @@ impl TrainSequence {
         // Mirroring x is conjugation by F = diag(-1, 1, 1) of every pose (a mirrored world
         // seen by mirrored cameras); with the principal point at the centre the intrinsics stay.
         let first_inv = nemosplat_data::poses::invert_rigid(&self.poses[frames[0]]);
-        let mut cam_from_first = Vec::with_capacity(s);
+        let mut cameras = Vec::with_capacity(s);
         let mut enc = Vec::with_capacity(9 * s);
         for &f in frames {
             let mut m = nemosplat_data::poses::mul(&self.poses[f], &first_inv);
@@ -298,7 +298,7 @@ impl TrainSequence {
             enc.extend_from_slice(&nemosplat_model::streamvggt::pose::encode(
                 &m3, self.k[0], self.k[1], h, w,
             ));
-            cam_from_first.push(m.map(|row| row.map(|v| v as f32)));
+            cameras.push(Camera::from_parts(w, h, self.k, m));
         }
         let dev = Device::Cpu;
         let name = self
@@ -315,8 +315,7 @@ impl TrainSequence {
             water: Tensor::from_vec(water, (s, h, w), &dev)?,
             classes: Tensor::from_vec(classes, (s, h, w), &dev)?,
             pose_enc: Tensor::from_vec(enc, (s, 9), &dev)?,
-            cam_from_first,
-            k: self.k.map(|v| v as f32),
+            cameras,
             scale,
             source: format!("{name}{frames:?}{}", if mirror { " mirrored" } else { "" }),
         })

@@ -343,7 +343,11 @@ fn render_terms(
     let d_half = half(depth)?; // [S, hh, wh]
     let p_dyn = half(&dis.dynamic_prob)?.detach();
     let p_wat = half(&dis.water_prob)?.detach();
-    let k = clip.k;
+    let k = clip
+        .cameras
+        .first()
+        .ok_or_else(|| missing("clip's cameras"))?
+        .k();
     let dev = Device::Cpu;
     let rays = half_grid_rays(k, hh, wh)?;
     let mut means = Vec::with_capacity(s);
@@ -353,7 +357,7 @@ fn render_terms(
     let mut sh = Vec::with_capacity(s);
     for j in 0..s {
         let d = d_half.get(j)?.reshape((hh * wh, 1))?;
-        let g = frame_gaussians(&raw.get(j)?, &d, &rays, &clip.cam_from_first[j])?;
+        let g = frame_gaussians(&raw.get(j)?, &d, &rays, &clip.cameras[j].cam_from_world)?;
         means.push(g.means);
         quats.push(g.quats_wxyz);
         log_scales.push(g.log_scales);
@@ -406,7 +410,7 @@ fn render_terms(
             ops.push(opac_p[j].mul(&keep.flatten_all()?)?);
         }
         let opac_logits = logit(&Tensor::cat(&ops, 0)?)?;
-        let m = clip.cam_from_first[i];
+        let m = clip.cameras[i].cam_from_world;
         let cam = Tensor::from_vec(
             m.iter()
                 .flat_map(|r| r.iter().copied())
