@@ -36,12 +36,10 @@ struct Row {
 pub fn run(a: &QualityArgs) -> Result<()> {
     let mut rows = Vec::new();
     for p in &a.images {
-        let img = image::open(p)
-            .with_context(|| format!("{}: cannot read the image", p.display()))?
-            .to_rgb8();
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        let u = uciqe(img.as_raw(), w, h).with_context(|| p.display().to_string())?;
-        let q = uiqm(img.as_raw(), w, h).with_context(|| p.display().to_string())?;
+        // The format from the content: data sets hold JPEGs named `.png`.
+        let (w, h, rgb) = nemosplat_data::io::read_rgb8(p)?;
+        let u = uciqe(&rgb, w, h).with_context(|| p.display().to_string())?;
+        let q = uiqm(&rgb, w, h).with_context(|| p.display().to_string())?;
         rows.push(Row {
             image: p.display().to_string(),
             width: w,

@@ -69,6 +69,10 @@ pub fn run(a: &RefineArgs) -> Result<()> {
     }
     let mut rec = loaded.rec;
     refine_and_score(true, holdout, &rcfg, &recorded, &mut rec)?;
+    if !loaded.novel_stamps.is_empty() {
+        // The novel views again, between the refined cameras.
+        rec.novel_views = nemosplat_pipeline::outputs::novel_views_at(&rec, &loaded.novel_stamps);
+    }
     let overwrite = if a.force {
         Overwrite::Replace
     } else {

@@ -1,26 +1,33 @@
 //! `nemosplat convert`: a PyTorch checkpoint written the way `torch.save` writes it (by a
-//! standard-library script, no torch needed) converts to safetensors that load into the `tiny`
-//! configuration and reproduce the fixture's depth; the track head is dropped; junk is refused.
+//! standard-library script, no torch needed) converts to safetensors that load into the case's
+//! configuration (read from its json) and reproduce the fixture's depth, for every batch case of
+//! the StreamVGGT fixtures; the track head is dropped; junk is refused.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
-use candle_core::{DType, Device};
-use nemosplat_model::{GeometryConfig, GeometryNet};
-use std::path::{Path, PathBuf};
-use std::process::Command;
+// The model crate's fixture helpers (case discovery, the configuration of a case's json).
+#[path = "../../model/tests/common.rs"]
+mod common;
 
-fn fixtures() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    match std::env::var_os("NEMOSPLAT_FIXTURES") {
-        Some(p) if Path::new(&p).is_absolute() => p.into(),
-        Some(p) => root.join(p),
-        None => root.join("../shared/fixtures"),
-    }
-}
+use candle_core::{DType, Device};
+use nemosplat_model::GeometryNet;
+use std::path::Path;
+use std::process::Command;
 
 #[test]
 fn pth_converts_and_loads() {
+    for (name, j) in common::cases("batch") {
+        convert_case(&name, &j);
+    }
+}
+
+fn convert_case(name: &str, j: &serde_json::Value) {
     let tmp = tempfile::tempdir().unwrap();
-    let src = fixtures().join("streamvggt/tiny_batch.safetensors");
+    let src = common::fixture_dir().join(format!("{name}.safetensors"));
+    let src_tensors = candle_core::safetensors::load(&src, &Device::Cpu).unwrap();
+    let weights = src_tensors
+        .keys()
+        .filter(|k| k.starts_with("weights."))
+        .count();
     let pth = tmp.path().join("checkpoints.pth");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/make_pth.py");
     let st = Command::new("python3")
@@ -51,11 +58,11 @@ fn pth_converts_and_loads() {
     );
     let msg = String::from_utf8_lossy(&run.stdout);
     assert!(
-        msg.contains("213 tensors") && msg.contains("1 point/track-head"),
-        "{msg}"
+        msg.contains(&format!("{weights} tensors")) && msg.contains("1 point/track-head"),
+        "{name}: {msg}"
     );
-    let net = GeometryNet::load(&out, &GeometryConfig::tiny(), DType::F32, &Device::Cpu).unwrap();
-    let t = candle_core::safetensors::load(&src, &Device::Cpu).unwrap();
+    let net = GeometryNet::load(&out, &common::config(j), DType::F32, &Device::Cpu).unwrap();
+    let t = src_tensors;
     let o = net.forward_batch(&t["input.images"]).unwrap();
     let d = (o.depth - &t["output.depth"])
         .unwrap()

@@ -88,11 +88,19 @@ pub fn write_rgb_png(path: &Path, rgb: &[f32], width: usize, height: usize) -> R
     write_atomic(path, &encode_rgb_png(rgb, width, height)?)
 }
 
-/// Reads a PNG or JPEG (any colour type) as RGB in `[0, 1]`.
+/// Reads a PNG or JPEG (any colour type) as RGB in `[0, 1]`. The format comes from the
+/// content (a JPEG named `.png` is read as the JPEG it is), the size is checked against the
+/// decoder's memory limit before the pixels are allocated.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    let (w, h, rgb) = read_rgb8(path)?;
+    Ok(RgbImage::from_u8(w, h, &rgb))
+}
+
+/// The same image as 8-bit RGB: `(width, height, [H, W, 3])`.
+pub fn read_rgb8(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
     let img = open_image(path)?.to_rgb8();
     let (w, h) = (img.width() as usize, img.height() as usize);
-    Ok(RgbImage::from_u8(w, h, img.as_raw()))
+    Ok((w, h, img.into_raw()))
 }
 
 fn open_image(path: &Path) -> Result<image::DynamicImage> {

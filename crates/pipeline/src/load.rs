@@ -26,6 +26,9 @@ pub struct Loaded {
     pub rec: Reconstruction,
     pub input: PathBuf,
     pub holdout_every: Option<usize>,
+    /// The timestamps of the novel views it rendered (its `heldout/`), to render again after a
+    /// refinement from the refined cameras; empty when it has none.
+    pub novel_stamps: Vec<f64>,
 }
 
 /// Reads the reconstruction written at `dir`.
@@ -141,9 +144,14 @@ pub fn load(dir: &Path) -> Result<Loaded> {
         holdout: None,
         feed_forward_thumbs: Vec::new(),
     };
+    let novel_stamps = match seq.heldout()? {
+        Some(held) => held.meta.frames.iter().map(|f| f.stamp).collect(),
+        None => Vec::new(),
+    };
     Ok(Loaded {
         rec,
         input,
         holdout_every,
+        novel_stamps,
     })
 }

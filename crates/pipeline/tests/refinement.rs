@@ -30,6 +30,7 @@ struct Case {
     b: [f64; 3],
     target: Vec<f64>,
     prior: Vec<f64>,
+    haze: Vec<f64>,
 }
 
 fn case(seed: u64) -> Case {
@@ -55,6 +56,7 @@ fn case(seed: u64) -> Case {
         b: [0.1, 0.35, 0.5],
         target: rnd(&mut rng, 3 * n, 0.0, 1.0),
         prior,
+        haze: rnd(&mut rng, n, 0.0, 1.0),
     }
 }
 
@@ -70,10 +72,12 @@ fn evaluate(
         alpha: &c.alpha,
         depth_expected: &c.depth,
     };
+    // The open-water prior's weights, fixed (they are not differentiated).
     let m = MediumView {
         beta_d: &c.bd,
         beta_b: &c.bb,
         b_inf: c.b,
+        haze: Some(&c.haze),
     };
     frame_loss(&r, &m, &c.target, &c.prior, wts)
 }
@@ -118,6 +122,7 @@ fn clone_case(c: &Case) -> Case {
         b: c.b,
         target: c.target.clone(),
         prior: c.prior.clone(),
+        haze: c.haze.clone(),
     }
 }
 
@@ -129,14 +134,26 @@ fn objective_gradients_match_finite_differences_in_f64() {
         ObjectiveWeights {
             dssim: 0.0,
             depth: 0.0,
+            gray_world: 0.0,
+            open_water: 0.0,
         },
         ObjectiveWeights {
             dssim: 0.2,
             depth: 0.3,
+            gray_world: 0.7,
+            open_water: 0.4,
         },
         ObjectiveWeights {
             dssim: 1.0,
             depth: 0.0,
+            gray_world: 0.0,
+            open_water: 0.0,
+        },
+        ObjectiveWeights {
+            dssim: 0.0,
+            depth: 0.0,
+            gray_world: 2.0,
+            open_water: 3.0,
         },
     ] {
         let fl = evaluate(&c, &wts);

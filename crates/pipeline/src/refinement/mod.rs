@@ -111,6 +111,10 @@ pub struct RefineConfig {
     /// `L_TV` on the medium's residual grid and `L_Jerlov` on the attenuation.
     pub tv: f64,
     pub jerlov: f64,
+    /// Weight of the gray-world prior on the water-free render ([`objective`]).
+    pub gray_world: f64,
+    /// Weight of the open-water prior (coverage of hazy surfaces, [`objective`]).
+    pub open_water: f64,
     /// Highest SH degree, reached step by step over the first half.
     pub sh_degree: usize,
     /// Adaptive density control: from, until (fractions of the steps), every (steps).
@@ -151,6 +155,8 @@ impl Default for RefineConfig {
             depth_prior: 0.05,
             tv: 0.01,
             jerlov: 1.0,
+            gray_world: 1.0,
+            open_water: 0.5,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -643,14 +649,26 @@ fn evaluate(
         alpha: &r.alpha,
         depth_expected: &r.depth_expected,
     };
-    let mv = MediumView {
+    let mut mv = MediumView {
         beta_d: &bd,
         beta_b: &bb,
         b_inf: b,
+        haze: None,
     };
+    let hz = objective::haze(&rv, &mv);
+    mv.haze = Some(&hz);
     let wts = ObjectiveWeights {
         dssim: cfg.dssim,
         depth: cfg.depth_prior,
+        gray_world: match cfg.medium {
+            // Without a medium the render holds the water, which is not gray.
+            MediumRefine::Physical => cfg.gray_world,
+            MediumRefine::Off => 0.0,
+        },
+        open_water: match cfg.medium {
+            MediumRefine::Physical => cfg.open_water,
+            MediumRefine::Off => 0.0,
+        },
     };
     let fl = frame_loss(&rv, &mv, target, prior, &wts);
     STEP_TIMES.with(|t| t.borrow_mut()[1] += t1.elapsed().as_secs_f64());

@@ -9,7 +9,22 @@
 //! - the rendering loss `(1 - lambda) L1 + lambda (1 - SSIM)` of 3DGS (Kerbl et al. 2023, 11-tap
 //!   Gaussian window, sigma 1.5, zero padding, the map averaged);
 //! - `L_dc` as a scale-invariant log-depth prior to the network's depth (Eigen et al. 2014 with
-//!   lambda 1: the variance of the log ratio), since the network's depth has no metric scale.
+//!   lambda 1: the variance of the log ratio), since the network's depth has no metric scale;
+//! - the gray-world prior on the water-free render (SeaSplat, Yang et al. 2025; Sea-thru's
+//!   white balance): the mean colour of the covered pixels, `g_c = sum rgb_c / sum alpha`, has
+//!   equal channels, `L_gw = sum_c (g_c - mean(g))^2`. The recording alone cannot tell a red
+//!   surface far away in clear water from a grey one in red-absorbing water (colour and
+//!   attenuation trade per Gaussian); the prior picks the balanced split, which is where the
+//!   restored frames go wrong without it (red left dark);
+//! - the open-water prior: coverage costs in proportion to how hazy its surface is,
+//!   `L_ow = mean_p alpha_p h_p` with `h_p = 1 - mean_c e^{-beta_B z_p}`. A ray through open water
+//!   and one that meets a surface far away record the same `B_inf`, so nothing in the rendering
+//!   loss removes Gaussians painted into open water; they leave no trace in `I` but restoring
+//!   behind them divides by a vanishing transmission. The prior lets such pixels empty (open
+//!   water, masked) while near surfaces, which the recording pins, barely pay. `h` is a weight
+//!   computed once per step from the step's depth and medium ([`haze`], passed in
+//!   [`MediumView::haze`]) and not differentiated: the prior moves coverage, not the geometry or
+//!   the backscatter (differentiated, it pulled far surfaces closer and lowered `beta_B`).
 
 use nemosplat_splat::Real;
 use rayon::prelude::*;
@@ -126,6 +141,21 @@ pub struct MediumView<'a, T> {
     pub beta_d: &'a [T],
     pub beta_b: &'a [T],
     pub b_inf: [T; 3],
+    /// `[H, W]` the open-water prior's weights `h` ([`haze`]); none: no prior.
+    pub haze: Option<&'a [T]>,
+}
+
+/// `h_p = 1 - mean_c e^{-beta_B z_p}`, `[H, W]`: how much of pixel `p`'s surface the water
+/// veils (0 at the camera, 1 where it is indistinguishable from open water).
+pub fn haze<T: Real>(r: &Rendered<'_, T>, m: &MediumView<'_, T>) -> Vec<T> {
+    let third = T::one() / T::c(3.0);
+    (0..r.width * r.height)
+        .map(|p| {
+            let z = r.depth_expected[p].max(T::zero());
+            let s: T = (0..3).map(|c| (-m.beta_b[3 * p + c] * z).exp()).sum();
+            T::one() - third * s
+        })
+        .collect()
 }
 
 /// The rasterizer's outputs the objective reads, `[H, W, 3]` and `[H, W]`.
@@ -161,6 +191,10 @@ pub struct ObjectiveWeights {
     pub dssim: f64,
     /// Weight of the scale-invariant log-depth prior.
     pub depth: f64,
+    /// Weight of the gray-world prior on the water-free render.
+    pub gray_world: f64,
+    /// Weight of the open-water prior.
+    pub open_water: f64,
 }
 
 /// The per-frame loss and its gradients with respect to the rasterizer's outputs and the medium.
@@ -170,6 +204,10 @@ pub struct FrameLoss<T> {
     pub l1: f64,
     pub ssim: f64,
     pub depth: f64,
+    /// `L_gw` (unweighted).
+    pub gray_world: f64,
+    /// `L_ow` (unweighted).
+    pub open_water: f64,
     /// `[H, W, 3]`
     pub d_rgb: Vec<T>,
     /// `[H, W]`
@@ -237,6 +275,8 @@ pub fn frame_loss<T: Real>(
         l1,
         ssim,
         depth: 0.0,
+        gray_world: 0.0,
+        open_water: 0.0,
         d_rgb: vec![T::zero(); 3 * n],
         d_alpha: vec![T::zero(); n],
         d_depth_expected: vec![T::zero(); n],
@@ -266,6 +306,14 @@ pub fn frame_loss<T: Real>(
             out.d_depth_expected[p] = dz;
         }
     }
+    if wts.gray_world > 0.0 {
+        add_gray_world(r, T::c(wts.gray_world), &mut out);
+        out.loss += wts.gray_world * out.gray_world;
+    }
+    if let (true, Some(hz)) = (wts.open_water > 0.0, m.haze) {
+        add_open_water(r, hz, T::c(wts.open_water), &mut out);
+        out.loss += wts.open_water * out.open_water;
+    }
     if wts.depth > 0.0 {
         let px = depth_pixels(r, prior);
         if px.len() > 1 {
@@ -286,4 +334,45 @@ pub fn frame_loss<T: Real>(
         }
     }
     out
+}
+
+/// `L_gw` of the render into `out.gray_world`, and its gradient, times `w`, added to `d_rgb`
+/// and `d_alpha`. `g_c = S_c / A` with `S_c = sum_p rgb_pc`, `A = sum_p alpha_p`; the mean's own
+/// derivative cancels (`sum_c (g_c - mean) = 0`), so `dL/dg_c = 2 (g_c - mean)`.
+fn add_gray_world<T: Real>(r: &Rendered<'_, T>, w: T, out: &mut FrameLoss<T>) {
+    let n = r.width * r.height;
+    let area = r.alpha.iter().copied().sum::<T>();
+    if area <= T::c(1e-6) {
+        return;
+    }
+    let mut g = [T::zero(); 3];
+    for p in 0..n {
+        for (c, gc) in g.iter_mut().enumerate() {
+            *gc = *gc + r.rgb[3 * p + c];
+        }
+    }
+    let g = g.map(|s| s / area);
+    let mean = (g[0] + g[1] + g[2]) / T::c(3.0);
+    let dg = g.map(|v| T::c(2.0) * (v - mean));
+    out.gray_world = g.iter().map(|&v| ((v - mean) * (v - mean)).f64()).sum();
+    let d_area = -(dg[0] * g[0] + dg[1] * g[1] + dg[2] * g[2]) / area;
+    for p in 0..n {
+        for c in 0..3 {
+            out.d_rgb[3 * p + c] = out.d_rgb[3 * p + c] + w * dg[c] / area;
+        }
+        out.d_alpha[p] = out.d_alpha[p] + w * d_area;
+    }
+}
+
+/// `L_ow = mean_p alpha_p h_p` into `out.open_water` and its gradient times `w` added to
+/// `d_alpha` (`h` is a constant weight, see the module docs).
+fn add_open_water<T: Real>(r: &Rendered<'_, T>, haze: &[T], w: T, out: &mut FrameLoss<T>) {
+    let n = r.width * r.height;
+    let inv = T::one() / T::c(n as f64);
+    let mut total = 0.0;
+    for p in 0..n {
+        total += (r.alpha[p] * haze[p] * inv).f64();
+        out.d_alpha[p] = out.d_alpha[p] + w * haze[p] * inv;
+    }
+    out.open_water = total;
 }
