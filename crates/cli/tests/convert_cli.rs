@@ -94,3 +94,45 @@ fn convert_case(name: &str, j: &serde_json::Value) {
         "nothing written"
     );
 }
+
+/// A crafted checkpoint whose pickle calls `os.system` is refused without running anything, in
+/// one line naming the file (no backtrace unless RUST_BACKTRACE asks for one), writing nothing.
+#[test]
+fn crafted_pickle_is_refused_in_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let marker = tmp.path().join("pwned");
+    let evil = tmp.path().join("evil.pth");
+    let script = format!(
+        "import pickle, zipfile\n\
+         class E:\n    def __reduce__(self):\n        import os\n        return (os.system, ('touch {}',))\n\
+         z = zipfile.ZipFile('{}', 'w')\n\
+         z.writestr('archive/data.pkl', pickle.dumps(E(), protocol=2))\n\
+         z.writestr('archive/version', b'3\\n')\n\
+         z.close()\n",
+        marker.display(),
+        evil.display()
+    );
+    let st = Command::new("python3")
+        .args(["-c", &script])
+        .status()
+        .unwrap();
+    assert!(st.success(), "writing the crafted checkpoint failed");
+    let out = tmp.path().join("x.safetensors");
+    let run = Command::new(env!("CARGO_BIN_EXE_nemosplat"))
+        .arg("convert")
+        .arg(&evil)
+        .arg(&out)
+        .env_remove("RUST_BACKTRACE")
+        .env_remove("RUST_LIB_BACKTRACE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        !run.status.success(),
+        "the crafted checkpoint must be refused"
+    );
+    assert!(!marker.exists(), "the pickle's call ran");
+    assert!(!out.exists(), "nothing may be written");
+    assert!(err.contains("evil.pth"), "the error names the file: {err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+}

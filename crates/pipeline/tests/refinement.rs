@@ -30,7 +30,6 @@ struct Case {
     b: [f64; 3],
     target: Vec<f64>,
     prior: Vec<f64>,
-    haze: Vec<f64>,
 }
 
 fn case(seed: u64) -> Case {
@@ -56,7 +55,6 @@ fn case(seed: u64) -> Case {
         b: [0.1, 0.35, 0.5],
         target: rnd(&mut rng, 3 * n, 0.0, 1.0),
         prior,
-        haze: rnd(&mut rng, n, 0.0, 1.0),
     }
 }
 
@@ -72,12 +70,10 @@ fn evaluate(
         alpha: &c.alpha,
         depth_expected: &c.depth,
     };
-    // The open-water prior's weights, fixed (they are not differentiated).
     let m = MediumView {
         beta_d: &c.bd,
         beta_b: &c.bb,
         b_inf: c.b,
-        haze: Some(&c.haze),
     };
     frame_loss(&r, &m, &c.target, &c.prior, wts)
 }
@@ -122,7 +118,6 @@ fn clone_case(c: &Case) -> Case {
         b: c.b,
         target: c.target.clone(),
         prior: c.prior.clone(),
-        haze: c.haze.clone(),
     }
 }
 

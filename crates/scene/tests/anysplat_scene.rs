@@ -3,7 +3,7 @@
 //! `voxel_synthetic` with exact ties, negative indices and extreme confidences).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic on broken fixtures
 
-use nemosplat_scene::gaussian::GaussianSet;
+use nemosplat_scene::gaussian::{raw_channels, GaussianSet};
 use nemosplat_scene::unproject::{unproject, PixelCentre};
 use nemosplat_scene::voxel::{voxel_indices, voxelize};
 use std::collections::HashMap;
@@ -132,12 +132,39 @@ fn check_gaussians(st: &St, g: &GaussianSet) {
     );
 }
 
+/// Every case json of the AnySplat fixtures with `inputs_from` (a Gaussian-head case, whatever
+/// its name), sorted by name.
+fn gs_cases() -> Vec<(PathBuf, serde_json::Value)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(fixtures()).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "json") {
+            let j: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            if j.get("inputs_from").is_some() {
+                out.push((p, j));
+            }
+        }
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    assert!(
+        !out.is_empty(),
+        "no Gaussian-head case in {}",
+        fixtures().display()
+    );
+    out
+}
+
 #[test]
-fn tiny_gs_unprojection_fusion_and_activation() {
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiny_gs.json")).unwrap())
-            .unwrap();
-    let st = St::open(&fixtures().join("tiny_gs.safetensors"));
+fn gs_cases_unprojection_fusion_and_activation() {
+    for (path, j) in gs_cases() {
+        eprintln!("== {}", path.display());
+        gs_case(&path, &j);
+    }
+}
+
+fn gs_case(path: &Path, j: &serde_json::Value) {
+    let st = St::open(&path.with_extension("safetensors"));
     let from = j["inputs_from"]["file"]
         .as_str()
         .unwrap()
@@ -174,47 +201,80 @@ fn tiny_gs_unprojection_fusion_and_activation() {
     }
     check("means", &means, &st.f("output.means"), 1e-6, 0.0);
 
-    // Voxelisation from the stored means (bit-exact input) and raw channels, (v, h, w) order.
+    // Voxelisation from the stored means (bit-exact input) and raw channels, (v, h, w) order:
+    // it needs every frame's raw channels, which a case may store for some frames only.
     let stored_means = st.f("output.means");
-    let c = 84;
-    let (mut feats, mut conf) = (Vec::new(), Vec::new());
-    for f in 0..v {
-        let raw = st.f(&format!("output.raw_gs.frame{f}"));
-        for p in 0..h * w {
-            for ch in 0..c - 1 {
-                feats.push(raw[ch * h * w + p]);
-            }
-            conf.push(raw[(c - 1) * h * w + p]);
-        }
+    let frames_stored: Vec<u64> = j["raw_gs_frames_stored"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+        .unwrap_or_default();
+    if !(0..v as u64).all(|f| frames_stored.contains(&f)) {
+        eprintln!(
+            "{}: voxelisation skipped (raw channels stored for frames {frames_stored:?} of {v})",
+            path.display()
+        );
+    } else {
+        voxel_stages(&st, j, &stored_means, v, h * w);
     }
-    let vs = j["config"]["voxel_size_fixture"].as_f64().unwrap() as f32;
-    let vx = voxelize(&stored_means, &feats, &conf, vs).unwrap();
-    check_voxels(&st, &vx, "inter.voxel.");
-    let repo = j["config"]["voxel_size_repo"].as_f64().unwrap() as f32;
-    let vr = voxelize(&stored_means, &feats, &conf, repo).unwrap();
-    assert_eq!(
-        vr.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
-        st.i("inter.voxel_repo_size.inverse_indices"),
-        "repo voxel size, with ties"
-    );
-
+    let sh_degree = j["config"]["gaussian_adapter"]["sh_degree"]
+        .as_u64()
+        .unwrap_or(4) as usize;
     let g = GaussianSet::activate(
         &st.f("output.voxel.means"),
         &st.f("output.voxel.feats"),
-        4,
+        sh_degree,
         0.0,
     )
     .unwrap();
     check_gaussians(&st, &g);
 }
 
+fn voxel_stages(st: &St, j: &serde_json::Value, stored_means: &[f32], v: usize, hw: usize) {
+    let c = st.f("output.raw_gs.frame0").len() / hw;
+    let (mut feats, mut conf) = (Vec::new(), Vec::new());
+    for f in 0..v {
+        let raw = st.f(&format!("output.raw_gs.frame{f}"));
+        for p in 0..hw {
+            for ch in 0..c - 1 {
+                feats.push(raw[ch * hw + p]);
+            }
+            conf.push(raw[(c - 1) * hw + p]);
+        }
+    }
+    let vs = j["config"]["voxel_size_fixture"].as_f64().unwrap() as f32;
+    let vx = voxelize(stored_means, &feats, &conf, vs).unwrap();
+    check_voxels(&st, &vx, "inter.voxel.");
+    let repo = j["config"]["voxel_size_repo"].as_f64().unwrap() as f32;
+    let vr = voxelize(stored_means, &feats, &conf, repo).unwrap();
+    assert_eq!(
+        vr.inverse.iter().map(|&x| x as i32).collect::<Vec<_>>(),
+        st.i("inter.voxel_repo_size.inverse_indices"),
+        "repo voxel size, with ties"
+    );
+}
+
 #[test]
-fn voxel_synthetic_ties_negative_indices_and_extreme_confidences() {
-    let j: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(fixtures().join("voxel_synthetic.json")).unwrap(),
-    )
-    .unwrap();
-    let st = St::open(&fixtures().join("voxel_synthetic.safetensors"));
+fn voxel_cases_ties_negative_indices_and_extreme_confidences() {
+    let mut n = 0;
+    for e in std::fs::read_dir(fixtures()).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_none_or(|x| x != "json") {
+            continue;
+        }
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        // A voxel-only case: points, features and confidences in, voxels out.
+        if j.get("voxel_size").is_some() && j.get("inputs_from").is_none() {
+            eprintln!("== {}", p.display());
+            voxel_case(&p, &j);
+            n += 1;
+        }
+    }
+    assert!(n > 0, "no voxel case in {}", fixtures().display());
+}
+
+fn voxel_case(path: &Path, j: &serde_json::Value) {
+    let st = St::open(&path.with_extension("safetensors"));
     let vs = j["voxel_size"].as_f64().unwrap() as f32;
     let pts = st.f("input.points");
     let idx: Vec<i32> = voxel_indices(&pts, vs).into_iter().flatten().collect();
@@ -225,6 +285,11 @@ fn voxel_synthetic_ties_negative_indices_and_extreme_confidences() {
     );
     let vx = voxelize(&pts, &st.f("input.feats"), &st.f("input.conf"), vs).unwrap();
     check_voxels(&st, &vx, "inter.");
-    let g = GaussianSet::activate(&vx.means, &vx.feats, 4, 0.0).unwrap();
+    // The activation's degree from the feature width: 3 (d + 1)^2 colour channels + 8.
+    let f = vx.feats.len() / (vx.means.len() / 3).max(1);
+    let degree = (0..=4)
+        .find(|&d| raw_channels(d) == f)
+        .unwrap_or_else(|| panic!("{}: {f} feature channels fit no SH degree", path.display()));
+    let g = GaussianSet::activate(&vx.means, &vx.feats, degree, 0.0).unwrap();
     check_gaussians(&st, &g);
 }

@@ -156,7 +156,7 @@ impl Default for RefineConfig {
             tv: 0.01,
             jerlov: 1.0,
             gray_world: 1.0,
-            open_water: 0.5,
+            open_water: 0.1,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -649,14 +649,11 @@ fn evaluate(
         alpha: &r.alpha,
         depth_expected: &r.depth_expected,
     };
-    let mut mv = MediumView {
+    let mv = MediumView {
         beta_d: &bd,
         beta_b: &bb,
         b_inf: b,
-        haze: None,
     };
-    let hz = objective::haze(&rv, &mv);
-    mv.haze = Some(&hz);
     let wts = ObjectiveWeights {
         dssim: cfg.dssim,
         depth: cfg.depth_prior,

@@ -21,10 +21,9 @@
 //!   and one that meets a surface far away record the same `B_inf`, so nothing in the rendering
 //!   loss removes Gaussians painted into open water; they leave no trace in `I` but restoring
 //!   behind them divides by a vanishing transmission. The prior lets such pixels empty (open
-//!   water, masked) while near surfaces, which the recording pins, barely pay. `h` is a weight
-//!   computed once per step from the step's depth and medium ([`haze`], passed in
-//!   [`MediumView::haze`]) and not differentiated: the prior moves coverage, not the geometry or
-//!   the backscatter (differentiated, it pulled far surfaces closer and lowered `beta_B`).
+//!   water, masked) while near surfaces, which the recording pins, barely pay. Differentiated
+//!   in full (coverage, depth and `beta_B`): held as a constant weight instead, it thinned
+//!   the whole scene (boulder_201: depth AbsRel 0.22 -> 0.32, restored J 16.8 -> 15.6 dB).
 
 use nemosplat_splat::Real;
 use rayon::prelude::*;
@@ -141,21 +140,6 @@ pub struct MediumView<'a, T> {
     pub beta_d: &'a [T],
     pub beta_b: &'a [T],
     pub b_inf: [T; 3],
-    /// `[H, W]` the open-water prior's weights `h` ([`haze`]); none: no prior.
-    pub haze: Option<&'a [T]>,
-}
-
-/// `h_p = 1 - mean_c e^{-beta_B z_p}`, `[H, W]`: how much of pixel `p`'s surface the water
-/// veils (0 at the camera, 1 where it is indistinguishable from open water).
-pub fn haze<T: Real>(r: &Rendered<'_, T>, m: &MediumView<'_, T>) -> Vec<T> {
-    let third = T::one() / T::c(3.0);
-    (0..r.width * r.height)
-        .map(|p| {
-            let z = r.depth_expected[p].max(T::zero());
-            let s: T = (0..3).map(|c| (-m.beta_b[3 * p + c] * z).exp()).sum();
-            T::one() - third * s
-        })
-        .collect()
 }
 
 /// The rasterizer's outputs the objective reads, `[H, W, 3]` and `[H, W]`.
@@ -310,8 +294,8 @@ pub fn frame_loss<T: Real>(
         add_gray_world(r, T::c(wts.gray_world), &mut out);
         out.loss += wts.gray_world * out.gray_world;
     }
-    if let (true, Some(hz)) = (wts.open_water > 0.0, m.haze) {
-        add_open_water(r, hz, T::c(wts.open_water), &mut out);
+    if wts.open_water > 0.0 {
+        add_open_water(r, m, T::c(wts.open_water), &mut out);
         out.loss += wts.open_water * out.open_water;
     }
     if wts.depth > 0.0 {
@@ -364,15 +348,36 @@ fn add_gray_world<T: Real>(r: &Rendered<'_, T>, w: T, out: &mut FrameLoss<T>) {
     }
 }
 
-/// `L_ow = mean_p alpha_p h_p` into `out.open_water` and its gradient times `w` added to
-/// `d_alpha` (`h` is a constant weight, see the module docs).
-fn add_open_water<T: Real>(r: &Rendered<'_, T>, haze: &[T], w: T, out: &mut FrameLoss<T>) {
+/// `L_ow = mean_p alpha_p h_p` into `out.open_water`, and its gradient times `w` added to
+/// `d_alpha`, `d_depth_expected` (where the depth is positive, as the composition reads it) and
+/// `d_beta_b`.
+fn add_open_water<T: Real>(
+    r: &Rendered<'_, T>,
+    m: &MediumView<'_, T>,
+    w: T,
+    out: &mut FrameLoss<T>,
+) {
     let n = r.width * r.height;
     let inv = T::one() / T::c(n as f64);
+    let third = T::one() / T::c(3.0);
     let mut total = 0.0;
     for p in 0..n {
-        total += (r.alpha[p] * haze[p] * inv).f64();
-        out.d_alpha[p] = out.d_alpha[p] + w * haze[p] * inv;
+        let zr = r.depth_expected[p];
+        let z = zr.max(T::zero());
+        let a = r.alpha[p];
+        let eb = [0, 1, 2].map(|c| (-m.beta_b[3 * p + c] * z).exp());
+        let h = T::one() - third * (eb[0] + eb[1] + eb[2]);
+        total += (a * h * inv).f64();
+        out.d_alpha[p] = out.d_alpha[p] + w * h * inv;
+        let mut dz = T::zero();
+        for c in 0..3 {
+            let k = 3 * p + c;
+            dz = dz + third * m.beta_b[k] * eb[c];
+            out.d_beta_b[k] = out.d_beta_b[k] + w * a * third * z * eb[c] * inv;
+        }
+        if zr > T::zero() {
+            out.d_depth_expected[p] = out.d_depth_expected[p] + w * a * dz * inv;
+        }
     }
     out.open_water = total;
 }
