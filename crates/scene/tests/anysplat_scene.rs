@@ -243,7 +243,7 @@ fn voxel_stages(st: &St, j: &serde_json::Value, stored_means: &[f32], v: usize, 
     }
     let vs = j["config"]["voxel_size_fixture"].as_f64().unwrap() as f32;
     let vx = voxelize(stored_means, &feats, &conf, vs).unwrap();
-    check_voxels(&st, &vx, "inter.voxel.");
+    check_voxels(st, &vx, "inter.voxel.");
     let repo = j["config"]["voxel_size_repo"].as_f64().unwrap() as f32;
     let vr = voxelize(stored_means, &feats, &conf, repo).unwrap();
     assert_eq!(
