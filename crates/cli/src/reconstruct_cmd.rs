@@ -46,6 +46,11 @@ pub struct ReconstructArgs {
     /// Keep one frame in N.
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Timestamps `i / FPS` for the frames of an image folder or a video (default: a sequence's
+    /// own, the sequence's when the folder is its `images/`, a video's frame rate, else one
+    /// second a frame).
+    #[arg(long)]
+    pub fps: Option<f64>,
     /// Also render novel views at the held-out timestamps of this sequence (its `heldout/`),
     /// posed by interpolating the predicted poses of the frames around each: views between
     /// input frames, scored by `eval --split heldout`. Only timestamps are read.
@@ -132,7 +137,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
     };
     let gt = Sequence::open(gt_dir)
         .with_context(|| format!("opening the oracle {}", gt_dir.display()))?;
-    let input = nemosplat_data::Input::open(&a.input)?;
+    let input = open_input(a)?;
     if input.path() != gt.root.as_path() && !matches!(input, nemosplat_data::Input::Sequence(_)) {
         tracing::warn!(
             "oracle mode reads the recorded frames of the ground truth; INPUT is only checked"
@@ -199,8 +204,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     };
     let model = &model;
     // Check the inputs before any output is touched.
-    let input = nemosplat_data::Input::open(&a.input)
-        .with_context(|| format!("reading {}", a.input.display()))?;
+    let input = open_input(a)?;
     let novel_stamps = match &a.novel_stamps_from {
         None => None,
         Some(dir) => {
@@ -295,6 +299,16 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         crate::alloc::peak() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
+}
+
+/// The input, with `--fps` applied.
+fn open_input(a: &ReconstructArgs) -> Result<nemosplat_data::Input> {
+    let input = nemosplat_data::Input::open(&a.input)
+        .with_context(|| format!("reading {}", a.input.display()))?;
+    Ok(match a.fps {
+        Some(fps) => input.with_fps(fps)?,
+        None => input,
+    })
 }
 
 /// The refinement's options, shared by `reconstruct --refine` and `refine`.

@@ -280,3 +280,99 @@ fn eval_refuses_bad_pairings_naming_the_folder() {
         "{md}"
     );
 }
+
+fn stamps(seq: &Path) -> Vec<f64> {
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(seq.join("sequence.json")).unwrap()).unwrap();
+    j["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["stamp"].as_f64().unwrap())
+        .collect()
+}
+
+/// A sequence's `images/` keeps the sequence's timestamps; `--fps` sets them for any folder;
+/// a reconstruction with timestamps 0, 1, 2, ... is paired with the ground truth by frame name,
+/// saying so, instead of failing the ATE.
+#[test]
+fn timestamps_of_image_folders_and_pairing_by_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let gt = t.join("gt");
+    ok(&[
+        "synth",
+        "--preset",
+        "deepsea",
+        "--frames",
+        "6",
+        "--size",
+        "64x48",
+        "--seed",
+        "3",
+        "--out",
+        &s(&gt),
+    ]);
+    let truth = stamps(&gt);
+    let from_images = t.join("from_images");
+    ok(&[
+        "reconstruct",
+        &s(&gt.join("images")),
+        "--model",
+        "tiny",
+        "--out",
+        &s(&from_images),
+    ]);
+    assert_eq!(
+        stamps(&from_images),
+        truth,
+        "SEQ/images keeps the sequence's timestamps"
+    );
+
+    // A plain folder of the same frames: one second a frame, or i / fps.
+    let plain = t.join("plain");
+    copy_dir(&gt.join("images"), &plain);
+    let at_fps = t.join("at_fps");
+    ok(&[
+        "reconstruct",
+        &s(&plain),
+        "--model",
+        "tiny",
+        "--fps",
+        "4",
+        "--out",
+        &s(&at_fps),
+    ]);
+    let want: Vec<f64> = (0..truth.len()).map(|i| i as f64 / 4.0).collect();
+    assert_eq!(stamps(&at_fps), want, "--fps 4");
+    let bad = nemosplat(&[
+        "reconstruct",
+        &s(&plain),
+        "--model",
+        "tiny",
+        "--fps",
+        "0",
+        "--out",
+        &s(&t.join("x")),
+    ]);
+    assert!(!bad.status.success(), "--fps 0 refused");
+    assert!(!t.join("x").exists(), "nothing written for a refused --fps");
+
+    let one_per_frame = t.join("one_per_frame");
+    ok(&[
+        "reconstruct",
+        &s(&plain),
+        "--model",
+        "tiny",
+        "--out",
+        &s(&one_per_frame),
+    ]);
+    let out = run_eval(&one_per_frame, &gt, &["--out", &s(&t.join("ev"))]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("paired by frame name"),
+        "the pairing is announced: {err}"
+    );
+}

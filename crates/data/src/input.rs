@@ -63,6 +63,10 @@ pub enum Input {
         dir: PathBuf,
         files: Vec<PathBuf>,
         colmap: Option<ColmapModel>,
+        /// The frames' timestamps (s): the enclosing sequence's when the folder is a sequence's
+        /// `images/` and every name is one of its frames, `i / fps` after [`Input::with_fps`],
+        /// else the frame index (1 fps).
+        stamps: Vec<f64>,
     },
     /// A video file.
     Video(VideoInfo),
@@ -113,7 +117,14 @@ impl Input {
                 format!("no images ({}) in this folder", IMAGE_EXTENSIONS.join(", ")),
             ));
         }
-        Ok(Input::Images { dir, files, colmap })
+        let stamps = sequence_stamps(&dir, &files)
+            .unwrap_or_else(|| (0..files.len()).map(|i| i as f64).collect());
+        Ok(Input::Images {
+            dir,
+            files,
+            colmap,
+            stamps,
+        })
     }
 
     /// Reads the selected frames, in order, calling `each` for every one (video frames are
@@ -144,7 +155,7 @@ impl Input {
                     }
                 }
             }
-            Input::Images { files, .. } => {
+            Input::Images { files, stamps, .. } => {
                 let mut size = None;
                 for (i, p) in files.iter().enumerate() {
                     let (keep, done) = select.keeps(i, kept);
@@ -174,7 +185,7 @@ impl Input {
                     each(Frame {
                         index: i,
                         name: stem(p),
-                        stamp: i as f64,
+                        stamp: stamps[i],
                         rgb,
                     })?;
                     kept += 1;
@@ -192,6 +203,37 @@ impl Input {
             .into());
         }
         Ok(kept)
+    }
+
+    /// Timestamps `i / fps` for every frame of an image folder or a video (a sequence folder
+    /// keeps its own; asking to change them is refused).
+    pub fn with_fps(self, fps: f64) -> Result<Input> {
+        if !(fps.is_finite() && fps > 0.0) {
+            return Err(DataError::Invalid(format!(
+                "--fps {fps}: must be a positive number of frames per second"
+            )));
+        }
+        match self {
+            Input::Sequence(s) => Err(DataError::format(
+                &s.root,
+                "a sequence folder has its own timestamps (sequence.json); --fps is for image folders and videos",
+            )),
+            Input::Images {
+                dir, files, colmap, ..
+            } => {
+                let stamps = (0..files.len()).map(|i| i as f64 / fps).collect();
+                Ok(Input::Images {
+                    dir,
+                    files,
+                    colmap,
+                    stamps,
+                })
+            }
+            Input::Video(mut info) => {
+                info.fps = fps;
+                Ok(Input::Video(info))
+            }
+        }
     }
 
     /// The path the input was opened from.
@@ -419,4 +461,24 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
         }
     }
     Ok(n)
+}
+
+/// The timestamps of `files` when `dir` is the `images/` folder of a sequence that lists every
+/// one of them by name (what `reconstruct SEQ/images` should keep: the sequence's time base).
+fn sequence_stamps(dir: &Path, files: &[PathBuf]) -> Option<Vec<f64>> {
+    let parent = dir.parent()?;
+    if dir.file_name()? != "images" || !Sequence::is_sequence(parent) {
+        return None;
+    }
+    let seq = Sequence::open(parent).ok()?;
+    let by_name: std::collections::HashMap<&str, f64> = seq
+        .meta
+        .frames
+        .iter()
+        .map(|f| (f.name.as_str(), f.stamp))
+        .collect();
+    files
+        .iter()
+        .map(|p| by_name.get(stem(p).as_str()).copied())
+        .collect()
 }

@@ -6,7 +6,7 @@ use super::{invalid, trajectory};
 use crate::Result;
 use nemosplat_data::io::write_atomic;
 use nemosplat_data::{Layer, Sequence};
-use nemosplat_eval::ate::{ate, Alignment};
+use nemosplat_eval::ate::{ate, Alignment, Trajectory};
 use nemosplat_eval::image::{psnr, ssim_3dgs, ssim_skimage};
 use nemosplat_eval::lpips::Lpips;
 use nemosplat_eval::plot::plot_trajectories;
@@ -96,6 +96,70 @@ fn title_of(seq: &Sequence, folder: &Path) -> String {
     }
 }
 
+/// The predicted trajectory, ready to associate with the ground truth's by timestamp (evo's
+/// rule). When fewer than 3 poses associate but the frames pair up (every predicted frame is a
+/// ground-truth frame by name, or both have as many frames), the prediction takes the ground
+/// truth's timestamps frame by frame, and a warning says so: a folder of images reconstructed
+/// without the sequence's time base gets timestamps 0, 1, 2, ... Otherwise the error gives both
+/// time ranges and how to fix it.
+fn paired_by_time_or_frame(
+    tg: &Trajectory,
+    mut tp: Trajectory,
+    gt: &Sequence,
+    pred: &Sequence,
+    max_diff: f64,
+) -> Result<Trajectory> {
+    if nemosplat_eval::ate::associate(tg, &tp, max_diff).len() >= 3 {
+        return Ok(tp);
+    }
+    let range = |t: &Trajectory| {
+        let lo = t.stamps.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = t.stamps.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        format!("{lo:.3}..{hi:.3} s")
+    };
+    let by_name: Option<Vec<f64>> = pred
+        .meta
+        .frames
+        .iter()
+        .map(|p| {
+            gt.meta
+                .frames
+                .iter()
+                .find(|g| g.name == p.name)
+                .map(|g| g.stamp)
+        })
+        .collect();
+    let (stamps, how) = match by_name {
+        Some(s) => (s, "frame name"),
+        None if pred.len() == gt.len() => (gt.meta.frames.iter().map(|g| g.stamp).collect(), "frame index"),
+        None => {
+            return Err(invalid(format!(
+                "the timestamps of {} ({}, {} frames) and {} ({}, {} frames) do not associate within {max_diff} s and the frames do not pair by name or count: reconstruct from the sequence folder (or its images/), or pass --fps",
+                pred.root.display(),
+                range(&tp),
+                pred.len(),
+                gt.root.display(),
+                range(tg),
+                gt.len()
+            )))
+        }
+    };
+    tracing::warn!(
+        pred = %pred.root.display(),
+        pred_stamps = %range(&tp),
+        gt_stamps = %range(tg),
+        "timestamps do not associate: poses paired by {how}"
+    );
+    eprintln!(
+        "note: {}: timestamps {} do not meet the ground truth's {}; poses paired by {how}",
+        pred.root.display(),
+        range(&tp),
+        range(tg)
+    );
+    tp.stamps = stamps;
+    Ok(tp)
+}
+
 /// Scores one sequence pair; writes its trajectory plot into `out`.
 pub fn score_sequence(
     a: &EvalOptions,
@@ -113,6 +177,7 @@ pub fn score_sequence(
     let alignment = a.alignment;
     let mut ate_summary = None;
     if let (Some(tg), Some(tp)) = (trajectory(&gt), trajectory(&pred)) {
+        let tp = paired_by_time_or_frame(&tg, tp, &gt, &pred, a.max_diff)?;
         let r = ate(&tg, &tp, alignment, a.max_diff).map_err(|e| {
             invalid(format!("{}: {e}", {
                 format!("ATE of {} against {}", pred_dir.display(), gt_dir.display())
