@@ -199,6 +199,7 @@ impl SequenceMeta {
                 self.width, self.height
             ));
         }
+        check_image_size(path, self.width, self.height)?;
         if self.frames.is_empty() {
             return bad("the sequence has no frames".into());
         }
@@ -761,4 +762,23 @@ impl SequenceWriter {
         self.committed = true;
         Ok(dest)
     }
+}
+
+/// Refuses a frame size above the renderer's limits (`nemosplat_splat::camera::MAX_IMAGE_SIDE`
+/// a side, `MAX_IMAGE_PIXELS` in all), before anything of that size is allocated: a size read
+/// from a file (sequence.json, a video's header) may lie.
+pub fn check_image_size(path: &Path, width: usize, height: usize) -> Result<()> {
+    use nemosplat_splat::camera::{MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE};
+    if width > MAX_IMAGE_SIDE
+        || height > MAX_IMAGE_SIDE
+        || width.saturating_mul(height) > MAX_IMAGE_PIXELS
+    {
+        return Err(DataError::format(
+            path,
+            format!(
+                "frame size {width}x{height} is above the limit ({MAX_IMAGE_SIDE} a side, {MAX_IMAGE_PIXELS} pixels)"
+            ),
+        ));
+    }
+    Ok(())
 }

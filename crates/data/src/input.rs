@@ -344,6 +344,7 @@ pub fn probe_video(path: &Path) -> Result<VideoInfo> {
     let (Some(width), Some(height)) = (dim("width"), dim("height")) else {
         return Err(DataError::format(path, "video stream without a size"));
     };
+    crate::format::check_image_size(path, width, height)?;
     let fps = s["avg_frame_rate"]
         .as_str()
         .and_then(|r| {

@@ -282,6 +282,12 @@ fn bad_folders_give_errors_naming_the_file() {
     v["frames"][1]["name"] = v["frames"][0]["name"].clone();
     std::fs::write(&meta_path, v.to_string()).unwrap();
     expect_err(&dir, &["appears twice"]);
+    // A size that lies (1e8 x 1e8 pixels) is refused before anything of it is allocated.
+    let mut v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    v["width"] = serde_json::json!(100_000_000u64);
+    v["height"] = serde_json::json!(100_000_000u64);
+    std::fs::write(&meta_path, v.to_string()).unwrap();
+    expect_err(&dir, &["sequence.json", "above the limit"]);
     std::fs::write(&meta_path, &good).unwrap();
 
     // Poses that do not match the frames.
