@@ -24,6 +24,9 @@ pub struct Checkpoint {
     dtype: DType,
 }
 
+/// The most a `.safetensors.gz` checkpoint may expand (weights compress by far less).
+pub const MAX_GZIP_RATIO: u64 = 64;
+
 impl Checkpoint {
     /// Reads a safetensors file (f32, f16 or bf16 tensors).
     /// A name ending in `.gz` is a gzip-compressed safetensors file (the shipped model: f16
@@ -36,10 +39,24 @@ impl Checkpoint {
         let tensors = if path.extension().is_some_and(|e| e == "gz") {
             use std::io::Read;
             let file = std::fs::File::open(path).map_err(|e| fail(format!("cannot open: {e}")))?;
+            // Bounded by the compressed size: weights compress by little (f16 by about a
+            // tenth), a gzip bomb by up to 1032:1; stop reading past the bound instead of
+            // filling the memory.
+            let compressed = file
+                .metadata()
+                .map_err(|e| fail(format!("cannot open: {e}")))?
+                .len();
+            let limit = compressed.saturating_mul(MAX_GZIP_RATIO).max(1 << 20);
             let mut bytes = Vec::new();
             flate2::read::GzDecoder::new(std::io::BufReader::new(file))
+                .take(limit + 1)
                 .read_to_end(&mut bytes)
                 .map_err(|e| fail(format!("not a readable gzip file: {e}")))?;
+            if bytes.len() as u64 > limit {
+                return Err(fail(format!(
+                    "decompresses to more than {MAX_GZIP_RATIO} times its {compressed} bytes: not a compressed checkpoint"
+                )));
+            }
             candle_core::safetensors::load_buffer(&bytes, dev)
                 .map_err(|e| fail(format!("cannot read safetensors: {e}")))?
         } else {

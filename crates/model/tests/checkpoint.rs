@@ -195,6 +195,22 @@ fn gzipped_checkpoints_load_the_same_tensors() {
         msg.contains("broken.safetensors.gz") && msg.contains("gzip"),
         "{msg}"
     );
+    // A gzip bomb (256 MiB of zeros in ~250 KiB) is refused once it passes the bound, before
+    // it is all in memory.
+    let bomb = dir.path().join("bomb.safetensors.gz");
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    let zeros = vec![0u8; 1 << 20];
+    for _ in 0..256 {
+        enc.write_all(&zeros).unwrap();
+    }
+    std::fs::write(&bomb, enc.finish().unwrap()).unwrap();
+    let msg = Checkpoint::from_safetensors(&bomb, DType::F32, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("bomb.safetensors.gz") && msg.contains("times its"),
+        "{msg}"
+    );
 }
 
 #[test]
