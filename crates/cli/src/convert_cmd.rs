@@ -23,9 +23,9 @@ pub enum StoreDtype {
 /// Arguments of `nemosplat convert`.
 #[derive(Debug, Args)]
 pub struct ConvertArgs {
-    /// PyTorch checkpoint (`torch.save` zip).
+    /// PyTorch checkpoint (`torch.save` zip), or a scene (`.ply`, `.splat`, `.spz`).
     pub input: PathBuf,
-    /// Output safetensors.
+    /// Output safetensors, or for a scene another scene format (by its extension).
     pub output: PathBuf,
     #[arg(long, value_enum, default_value_t = StoreDtype::Keep)]
     pub dtype: StoreDtype,
@@ -38,6 +38,9 @@ pub struct ConvertArgs {
 pub fn run(a: &ConvertArgs) -> Result<()> {
     if a.output.exists() && a.output == a.input {
         bail!("{}: output would overwrite the input", a.output.display());
+    }
+    if nemosplat_splat::SceneFormat::of(&a.input).is_some() {
+        return convert_scene(a);
     }
     let tensors = read_pth(&a.input)?;
     let total = tensors.len();
@@ -76,6 +79,26 @@ pub fn run(a: &ConvertArgs) -> Result<()> {
         a.output.display(),
         kept.len(),
         kept.len()
+    );
+    Ok(())
+}
+
+/// A scene from one format to another, told by the extensions.
+fn convert_scene(a: &ConvertArgs) -> Result<()> {
+    if nemosplat_splat::SceneFormat::of(&a.output).is_none() {
+        bail!(
+            "{}: a scene converts to .ply, .splat or .spz",
+            a.output.display()
+        );
+    }
+    let g = nemosplat_splat::read_scene(&a.input)?;
+    nemosplat_splat::write_scene(&a.output, &g)?;
+    let size = std::fs::metadata(&a.output).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "{} Gaussians (SH degree {}) written to {} ({size} bytes)",
+        g.len(),
+        g.sh_degree,
+        a.output.display()
     );
     Ok(())
 }

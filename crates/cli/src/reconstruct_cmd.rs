@@ -114,6 +114,9 @@ pub struct ReconstructArgs {
     pub refine: bool,
     #[command(flatten)]
     pub refinement: RefineFlags,
+    /// Also write the static scene as Niantic's `.spz` (version 3), `scene/static.spz`.
+    #[arg(long)]
+    pub spz: bool,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -159,7 +162,10 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         ..OracleConfig::default()
     };
     let t0 = std::time::Instant::now();
-    let rec = oracle::reconstruct(&gt, &cfg)?;
+    let mut rec = oracle::reconstruct(&gt, &cfg)?;
+    if a.spz {
+        rec.spz = outputs::SpzOutput::On;
+    }
     let summary = write_with_progress(&rec, &a.out, overwrite)?;
     let pred = Sequence::open(&a.out)?;
     let scores = oracle::score(&pred, &gt)?;
@@ -278,6 +284,9 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     refine_and_hold_out(a, &input, &ncfg, &rcfg, &mut rec)?;
     if let Some(st) = &novel_stamps {
         rec.novel_views = outputs::novel_views_at(&rec, st);
+    }
+    if a.spz {
+        rec.spz = outputs::SpzOutput::On;
     }
     rec.timings.insert(0, ("load model".into(), load_s));
     let n = rec.frames.len();

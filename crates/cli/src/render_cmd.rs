@@ -3,15 +3,13 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use nemosplat_splat::atomic_write::write_atomic;
-use nemosplat_splat::ply::read_ply;
-use nemosplat_splat::splat_format::read_splat;
 use nemosplat_splat::{render, Camera, Gaussians, RasterizeMode, Render, RenderSettings};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `nemosplat render`.
 #[derive(Debug, Args)]
 pub struct RenderArgs {
-    /// Scene file: INRIA 3DGS `.ply` or antimatter15 `.splat`.
+    /// Scene file: INRIA 3DGS `.ply`, antimatter15 `.splat` or Niantic `.spz` (version 3).
     #[arg(long)]
     pub scene: PathBuf,
     /// Camera JSON: {"width","height","fx","fy","cx","cy","cam_from_world": 4x4 row-major, "near"?, "far"?}.
@@ -60,22 +58,9 @@ fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
     }
 }
 
-/// Reads a scene by extension.
+/// Reads a scene by extension (`.ply`, `.splat`, `.spz`).
 pub fn read_scene(path: &Path) -> Result<Gaussians<f32>> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    let g = match ext.as_str() {
-        "ply" => read_ply(path)?,
-        "splat" => read_splat(path)?,
-        _ => bail!(
-            "{}: unknown scene format (expected .ply or .splat)",
-            path.display()
-        ),
-    };
-    Ok(g)
+    Ok(nemosplat_splat::read_scene(path)?)
 }
 
 /// PNG bytes of an 8-bit RGB image from `[H, W, 3]` floats.

@@ -219,3 +219,84 @@ fn bad_inputs_fail_with_the_file_named_and_write_nothing() {
         "only the three inputs: no output, no temporary file"
     );
 }
+
+/// `convert` between scene formats by extension and `render --scene X.spz`: a scene of the
+/// benchmark's kind (`bench scene`: 20k Gaussians, SH degree 3) taken PLY -> .spz -> PLY renders
+/// within 35 dB of the original (issue 18), the `.spz` and its PLY alike; a scene to a
+/// non-scene extension is refused. (The PLY fixtures' extreme values, DC terms of +-8, are
+/// outside what `.spz` stores: +-3.3.)
+#[test]
+fn scenes_convert_between_ply_splat_and_spz() {
+    let dir = tempfile::tempdir().unwrap();
+    let ply = dir.path().join("scene.ply");
+    let cam = dir.path().join("cam.json");
+    let st = nemosplat()
+        .args([
+            "bench", "scene", "--n", "20000", "--size", "160x120", "--out",
+        ])
+        .arg(&ply)
+        .arg("--camera")
+        .arg(&cam)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let spz = dir.path().join("a.spz");
+    let back = dir.path().join("b.ply");
+    for (from, to) in [(&ply, &spz), (&spz, &back)] {
+        let st = nemosplat()
+            .arg("convert")
+            .arg(from)
+            .arg(to)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "convert {} {}: {}",
+            from.display(),
+            to.display(),
+            String::from_utf8_lossy(&st.stderr)
+        );
+    }
+    let rgb = |scene: &Path, tag: &str| {
+        let raw = dir.path().join(format!("{tag}.safetensors"));
+        let st = nemosplat()
+            .args(["render", "--scene"])
+            .arg(scene)
+            .arg("--camera")
+            .arg(&cam)
+            .arg("--out")
+            .arg(dir.path().join(format!("{tag}.png")))
+            .arg("--raw")
+            .arg(&raw)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        read_raw(&raw)["rgb"].f32()
+    };
+    let (a, b, c) = (rgb(&ply, "a"), rgb(&spz, "s"), rgb(&back, "b"));
+    assert_eq!(b, c, "the .spz and its PLY conversion render alike");
+    let mse = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| f64::from(x.clamp(0.0, 1.0) - y.clamp(0.0, 1.0)).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
+    let psnr = 10.0 * (1.0 / mse.max(1e-20)).log10();
+    assert!(psnr >= 35.0, "PLY -> .spz -> PLY renders at {psnr:.2} dB");
+    eprintln!("PLY -> .spz -> PLY: {psnr:.2} dB");
+    let bad = nemosplat()
+        .arg("convert")
+        .arg(&ply)
+        .arg(dir.path().join("x.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success(), "a scene to .safetensors is refused");
+}

@@ -143,6 +143,7 @@ pub fn load(dir: &Path) -> Result<Loaded> {
         refinement: None,
         holdout: None,
         feed_forward_thumbs: Vec::new(),
+        spz: Default::default(),
     };
     let novel_stamps = match seq.heldout()? {
         Some(held) => held.meta.frames.iter().map(|f| f.stamp).collect(),

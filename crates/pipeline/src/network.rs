@@ -528,5 +528,6 @@ pub fn reconstruct(
         refinement: None,
         holdout: None,
         feed_forward_thumbs: Vec::new(),
+        spz: Default::default(),
     })
 }

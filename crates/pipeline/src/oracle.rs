@@ -574,6 +574,7 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
         refinement: None,
         holdout: None,
         feed_forward_thumbs: Vec::new(),
+        spz: Default::default(),
     })
 }
 

@@ -180,6 +180,17 @@ pub struct Reconstruction {
     /// The feed-forward `I_obs` and `J_GS` of the contact sheet's frames, kept before the
     /// refinement replaced the scene (the sheet shows both).
     pub feed_forward_thumbs: Vec<(usize, [Vec<f32>; 2])>,
+    /// Whether `scene/static.spz` is written beside `scene/static.ply`.
+    pub spz: SpzOutput,
+}
+
+/// `reconstruct --spz`: the static scene also as Niantic's `.spz` (version 3; the viewer loads
+/// it, about a tenth of the PLY).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SpzOutput {
+    #[default]
+    Off,
+    On,
 }
 
 /// The frames the contact sheet shows: first, middle, last.
@@ -425,13 +436,17 @@ fn write_novel_views(
 
 /// `scene/static.ply`, `scene/dynamic/NNNNNN.ply` and `scene/scene4d.ply` (every Gaussian with a
 /// temporal centre and scale, static ones timeless).
-fn write_scene_plys(sd: &Path, scene: &Scene4D) -> Result<()> {
+fn write_scene_plys(sd: &Path, scene: &Scene4D, spz: SpzOutput) -> Result<()> {
     let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| -> Result<()> {
         let bytes = encode_ply_with(g, PlyFormat::BinaryLittleEndian, &[])
             .map_err(nemosplat_scene::SceneError::from)?;
         Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
     };
     ply(&sd.join("static.ply"), scene.static_splat())?;
+    if spz == SpzOutput::On {
+        nemosplat_splat::spz::write_spz(&sd.join("static.spz"), scene.static_splat())
+            .map_err(nemosplat_scene::SceneError::from)?;
+    }
     let mut all = scene.static_set().clone();
     let n_frames = scene.dynamic.len().max(1) as f32;
     let mut t_center = vec![0.5f32; scene.static_set().len()];
@@ -483,8 +498,8 @@ fn output_list(dir: &Path, rec: &Reconstruction) -> Vec<String> {
         "report.md",
     ];
     let mut out: Vec<String> = FIXED.iter().map(|s| s.to_string()).collect();
-    for opt in ["confidence/", "restored/"] {
-        if dir.join(opt).is_dir() {
+    for opt in ["confidence/", "restored/", "scene/static.spz"] {
+        if dir.join(opt).exists() {
             out.push(opt.into());
         }
     }
@@ -649,7 +664,7 @@ pub fn write(
             progress(done + i, total)
         })?;
     }
-    write_scene_plys(&dir.join("scene"), &rec.scene)?;
+    write_scene_plys(&dir.join("scene"), &rec.scene, rec.spz)?;
     write_holdout(&dir, rec)?;
     write_refinement_curve(&dir, rec)?;
     write_json(

@@ -69,6 +69,14 @@ impl<T: Real> Arith for Dual3<T> {
     }
 }
 
+/// Plain values (the bases alone, e.g. for their parity).
+impl Arith for f64 {
+    #[inline(always)]
+    fn k(c: f64) -> Self {
+        c
+    }
+}
+
 /// Evaluates the first `(degree+1)^2` bases at the unit direction (x, y, z) into `out`.
 #[inline]
 pub fn eval_bases<S: Arith>(degree: usize, x: S, y: S, z: S, out: &mut [S; 25]) {

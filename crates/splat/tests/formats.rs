@@ -10,6 +10,7 @@ use nemosplat_splat::ply::{encode_ply, parse_ply, read_ply, write_ply, PlyFormat
 use nemosplat_splat::splat_format::{
     encode_splat, gaussians_to_records, parse_splat_records, read_splat, records_to_gaussians,
 };
+use nemosplat_splat::{render, RenderSettings};
 use std::path::{Path, PathBuf};
 
 fn ply_cases() -> Vec<PathBuf> {
@@ -315,4 +316,104 @@ fn sizes_in_headers_are_checked_before_allocating() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("camera.json") && e.contains("limit"), "{e}");
+}
+
+/// PSNR (dB) of two renders in [0, 1] (the metrics crate is above this one; a plain one here).
+fn render_psnr(a: &[f32], b: &[f32]) -> f64 {
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| f64::from(x.clamp(0.0, 1.0) - y.clamp(0.0, 1.0)).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
+    10.0 * (1.0 / mse.max(1e-20)).log10()
+}
+
+/// PLY -> .spz -> PLY: the scene renders within 35 dB of the original (issue 18's bar), from
+/// several views, at every SH degree; the attributes are within the format's quantisation.
+#[test]
+fn spz_round_trip_renders_like_the_original() {
+    use nemosplat_splat::spz::{read_spz, write_spz};
+    let dir = tempfile::tempdir().unwrap();
+    for degree in [0usize, 1, 3] {
+        let mut g = nemosplat_splat::bench::scene(4000, 7 + degree as u64);
+        if degree != 3 {
+            let k = nemosplat_splat::num_sh_coeffs(degree);
+            g.sh =
+                g.sh.chunks_exact(48)
+                    .flat_map(|s| s[..3 * k].to_vec())
+                    .collect();
+            g.sh_degree = degree;
+        }
+        let ply = dir.path().join(format!("a{degree}.ply"));
+        write_ply(&ply, &g, PlyFormat::BinaryLittleEndian).unwrap();
+        let spz = dir.path().join(format!("a{degree}.spz"));
+        write_spz(&spz, &read_ply(&ply).unwrap()).unwrap();
+        let back = read_spz(&spz).unwrap();
+        assert_eq!(back.len(), g.len(), "count");
+        assert_eq!(back.sh_degree, degree, "degree");
+        for (a, b) in g.means.iter().zip(&back.means) {
+            assert!((a - b).abs() <= 0.5 / 4096.0 + 1e-6, "position {a} vs {b}");
+        }
+        for (a, b) in g.log_scales.iter().zip(&back.log_scales) {
+            if *a > -10.0 && *a < 5.9 {
+                assert!((a - b).abs() <= 1.0 / 32.0 + 1e-5, "log-scale {a} vs {b}");
+            }
+        }
+        let size = std::fs::metadata(&spz).unwrap().len();
+        let ply_size = std::fs::metadata(&ply).unwrap().len();
+        assert!(
+            size * 3 < ply_size,
+            ".spz {size} bytes against PLY {ply_size}"
+        );
+        let s = RenderSettings::default();
+        for (w, h, yaw) in [(160usize, 120usize, 0.0f32), (200, 150, 0.25)] {
+            let mut cam = nemosplat_splat::bench::camera(w, h);
+            let (sn, cs) = yaw.sin_cos();
+            cam.cam_from_world[0][0] = cs;
+            cam.cam_from_world[0][2] = sn;
+            cam.cam_from_world[2][0] = -sn;
+            cam.cam_from_world[2][2] = cs;
+            let ra = render(&g, &cam, &s).unwrap();
+            let rb = render(&back, &cam, &s).unwrap();
+            let p = render_psnr(&ra.rgb, &rb.rgb);
+            assert!(
+                p >= 35.0,
+                "degree {degree}, view {w}x{h} yaw {yaw}: {p:.2} dB"
+            );
+        }
+    }
+}
+
+/// Bad `.spz` files are refused naming the file: not gzip, wrong magic, a count that lies,
+/// a gzip bomb.
+#[test]
+fn bad_spz_files_are_refused() {
+    use nemosplat_splat::spz::{pack, read_spz};
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let gz = |name: &str, raw: &[u8]| {
+        let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        e.write_all(raw).unwrap();
+        let p = dir.path().join(name);
+        std::fs::write(&p, e.finish().unwrap()).unwrap();
+        p
+    };
+    let expect = |p: &Path, needle: &str| {
+        let e = read_spz(p).unwrap_err().to_string();
+        assert!(
+            e.contains(p.file_name().unwrap().to_str().unwrap()) && e.contains(needle),
+            "{e}"
+        );
+    };
+    let plain = dir.path().join("plain.spz");
+    std::fs::write(&plain, b"not gzip").unwrap();
+    expect(&plain, "gzip");
+    expect(&gz("magic.spz", &[0u8; 32]), "NGSP");
+    let mut raw = pack(&nemosplat_splat::bench::scene(10, 1)).unwrap();
+    raw[8..12].copy_from_slice(&4_000_000_000u32.to_le_bytes());
+    expect(&gz("lying.spz", &raw), "claims");
+    let short = pack(&nemosplat_splat::bench::scene(10, 1)).unwrap();
+    expect(&gz("short.spz", &short[..short.len() - 5]), "claims");
+    expect(&gz("bomb.spz", &vec![0u8; 64 << 20]), "times its size");
 }
