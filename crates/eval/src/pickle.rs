@@ -130,13 +130,14 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
             0x88 => stack.push(Obj::Bool(true)),
             0x89 => stack.push(Obj::Bool(false)),
             b'c' => {
+                // A GLOBAL's module and name lines; one cut short by the end is an error.
                 let line = |pos: &mut usize| -> Result<String> {
-                    let start = *pos;
-                    while *pos < bytes.len() && bytes[*pos] != b'\n' {
-                        *pos += 1;
-                    }
-                    let s = String::from_utf8_lossy(&bytes[start..*pos]).into_owned();
-                    *pos += 1;
+                    let rest = bytes.get(*pos..).unwrap_or_default();
+                    let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| {
+                        err(name, format!("GLOBAL at byte {} is cut short", *pos))
+                    })?;
+                    let s = String::from_utf8_lossy(&rest[..n]).into_owned();
+                    *pos += n + 1;
                     Ok(s)
                 };
                 let g = format!("{}.{}", line(&mut pos)?, line(&mut pos)?);
@@ -287,4 +288,17 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
     }
     walk("", root, &mut out, name)?;
     Ok(out)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may panic
+mod cut_short {
+    /// A GLOBAL whose lines run past the end is an error, not a panic (found by the fuzzer).
+    #[test]
+    fn a_global_cut_short_is_an_error() {
+        for b in [&b"\x80\x03cnumpy"[..], b"\x80\x03cnumpy\nndarr", b"c"] {
+            let e = super::parse_ckpt("x.ckpt", b).unwrap_err().to_string();
+            assert!(e.contains("x.ckpt"), "{e}");
+        }
+    }
 }

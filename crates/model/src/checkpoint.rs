@@ -260,7 +260,7 @@ pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
     };
     let mut last = String::from("no tensors found");
     for key in [None, Some("model"), Some("state_dict")] {
-        match candle_core::pickle::read_all_with_key(path, key) {
+        match read_all_caught(path, key) {
             Ok(v) if !v.is_empty() => {
                 return Ok(v
                     .into_iter()
@@ -277,6 +277,25 @@ pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
         }
     }
     Err(err(format!("cannot read a PyTorch state dict: {last}")))
+}
+
+/// candle's unpickler on `path`, with its panics turned into errors: on some corrupt pickles
+/// (a tensor rebuilt from a tuple too short) it indexes past a vector (found by
+/// `crates/cli/tests/fuzz.rs`). The panic hook is silenced for the call so the user sees one
+/// error line, not a panic message.
+fn read_all_caught(
+    path: &Path,
+    key: Option<&str>,
+) -> std::result::Result<Vec<(String, Tensor)>, String> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let r = std::panic::catch_unwind(|| candle_core::pickle::read_all_with_key(path, key));
+    std::panic::set_hook(hook);
+    match r {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(_) => Err("the pickle is corrupt (candle's unpickler failed on it)".into()),
+    }
 }
 
 /// Parameters from several sources by key prefix: a key under `prefix` is looked up in the
