@@ -88,14 +88,7 @@ fn mutate(rng: &mut ChaCha8Rng, seed: &[u8], text: bool) -> Vec<u8> {
 }
 
 fn scene(n: usize, degree: usize) -> nemosplat_splat::Gaussians<f32> {
-    let mut g = nemosplat_splat::bench::scene(n, 5);
-    let k = nemosplat_splat::num_sh_coeffs(degree);
-    g.sh =
-        g.sh.chunks_exact(48)
-            .flat_map(|s| s[..3 * k].to_vec())
-            .collect();
-    g.sh_degree = degree;
-    g
+    nemosplat_splat::bench::scene_of_degree(n, 5, degree)
 }
 
 fn file_target(

@@ -20,6 +20,18 @@ pub trait PeakMeter {
     fn peak(&self) -> usize;
 }
 
+/// [`scene`] with its harmonics cut to `degree` (at most 3).
+pub fn scene_of_degree(n: usize, seed: u64, degree: usize) -> Gaussians<f32> {
+    let mut g = scene(n, seed);
+    let k = crate::num_sh_coeffs(degree.min(3));
+    g.sh =
+        g.sh.chunks_exact(48)
+            .flat_map(|s| s[..3 * k].to_vec())
+            .collect();
+    g.sh_degree = degree.min(3);
+    g
+}
+
 /// Random benchmark scene (see the module doc).
 pub fn scene(n: usize, seed: u64) -> Gaussians<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

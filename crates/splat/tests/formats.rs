@@ -336,15 +336,7 @@ fn spz_round_trip_renders_like_the_original() {
     use nemosplat_splat::spz::{read_spz, write_spz};
     let dir = tempfile::tempdir().unwrap();
     for degree in [0usize, 1, 3] {
-        let mut g = nemosplat_splat::bench::scene(4000, 7 + degree as u64);
-        if degree != 3 {
-            let k = nemosplat_splat::num_sh_coeffs(degree);
-            g.sh =
-                g.sh.chunks_exact(48)
-                    .flat_map(|s| s[..3 * k].to_vec())
-                    .collect();
-            g.sh_degree = degree;
-        }
+        let g = nemosplat_splat::bench::scene_of_degree(4000, 7 + degree as u64, degree);
         let ply = dir.path().join(format!("a{degree}.ply"));
         write_ply(&ply, &g, PlyFormat::BinaryLittleEndian).unwrap();
         let spz = dir.path().join(format!("a{degree}.spz"));
