@@ -211,7 +211,12 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
                                 _ => Err(err(name, "bad array shape")),
                             })
                             .collect::<Result<_>>()?;
-                        let n: usize = shape.iter().product();
+                        let n = shape
+                            .iter()
+                            .try_fold(1usize, |a, &d| a.checked_mul(d))
+                            .and_then(|n| n.checked_mul(4))
+                            .ok_or_else(|| err(name, format!("array shape {shape:?} overflows")))?
+                            / 4;
                         if raw.len() != 4 * n {
                             return Err(err(
                                 name,
