@@ -70,41 +70,30 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
             }
             b'}' => stack.push(Obj::Dict(Vec::new())),
             b'(' => stack.push(Obj::Mark),
-            b'q' => {
-                let k = take(&mut pos, 1)?[0] as u32;
-                memo.insert(
-                    k,
-                    stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| err(name, "BINPUT on empty stack"))?,
-                );
-            }
-            b'r' => {
-                let k = u32le(take(&mut pos, 4)?);
-                memo.insert(
-                    k,
-                    stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| err(name, "LONG_BINPUT on empty stack"))?,
-                );
-            }
-            b'h' => {
-                let k = take(&mut pos, 1)?[0] as u32;
-                stack.push(
-                    memo.get(&k)
-                        .cloned()
-                        .ok_or_else(|| err(name, format!("BINGET {k} unknown")))?,
-                );
-            }
-            b'j' => {
-                let k = u32le(take(&mut pos, 4)?);
-                stack.push(
-                    memo.get(&k)
-                        .cloned()
-                        .ok_or_else(|| err(name, format!("LONG_BINGET {k} unknown")))?,
-                );
+            // BINPUT / LONG_BINPUT and BINGET / LONG_BINGET: a 1- or 4-byte memo key.
+            b'q' | b'r' | b'h' | b'j' => {
+                let short = op == b'q' || op == b'h';
+                let k = if short {
+                    u32::from(take(&mut pos, 1)?[0])
+                } else {
+                    u32le(take(&mut pos, 4)?)
+                };
+                let what = match op {
+                    b'q' => "BINPUT",
+                    b'r' => "LONG_BINPUT",
+                    b'h' => "BINGET",
+                    _ => "LONG_BINGET",
+                };
+                if op == b'q' || op == b'r' {
+                    let top = stack.last().cloned();
+                    memo.insert(
+                        k,
+                        top.ok_or_else(|| err(name, format!("{what} on empty stack")))?,
+                    );
+                } else {
+                    let v = memo.get(&k).cloned();
+                    stack.push(v.ok_or_else(|| err(name, format!("{what} {k} unknown")))?);
+                }
             }
             b'X' => {
                 let n = u32le(take(&mut pos, 4)?) as usize;
@@ -112,12 +101,13 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
                     std::str::from_utf8(take(&mut pos, n)?).map_err(|_| err(name, "bad UTF-8"))?;
                 stack.push(Obj::Str(s.to_string()));
             }
-            b'C' => {
-                let n = take(&mut pos, 1)?[0] as usize;
-                stack.push(Obj::Bytes(take(&mut pos, n)?.to_vec()));
-            }
-            b'B' => {
-                let n = u32le(take(&mut pos, 4)?) as usize;
+            // SHORT_BINBYTES / BINBYTES: a 1- or 4-byte length.
+            b'C' | b'B' => {
+                let n = if op == b'C' {
+                    usize::from(take(&mut pos, 1)?[0])
+                } else {
+                    u32le(take(&mut pos, 4)?) as usize
+                };
                 stack.push(Obj::Bytes(take(&mut pos, n)?.to_vec()));
             }
             b'K' => stack.push(Obj::Int(take(&mut pos, 1)?[0] as i64)),
@@ -129,26 +119,7 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
             b'N' => stack.push(Obj::None),
             0x88 => stack.push(Obj::Bool(true)),
             0x89 => stack.push(Obj::Bool(false)),
-            b'c' => {
-                // A GLOBAL's module and name lines; one cut short by the end is an error.
-                let line = |pos: &mut usize| -> Result<String> {
-                    let rest = bytes.get(*pos..).unwrap_or_default();
-                    let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| {
-                        err(name, format!("GLOBAL at byte {} is cut short", *pos))
-                    })?;
-                    let s = String::from_utf8_lossy(&rest[..n]).into_owned();
-                    *pos += n + 1;
-                    Ok(s)
-                };
-                let g = format!("{}.{}", line(&mut pos)?, line(&mut pos)?);
-                match g.as_str() {
-                    "numpy.core.multiarray._reconstruct"
-                    | "numpy._core.multiarray._reconstruct"
-                    | "numpy.ndarray"
-                    | "numpy.dtype" => stack.push(Obj::Global(g)),
-                    other => return Err(err(name, format!("refusing pickle global `{other}`"))),
-                }
-            }
+            b'c' => stack.push(global(name, bytes, &mut pos)?),
             0x85..=0x87 => {
                 let n = (op - 0x84) as usize;
                 if stack.len() < n {
@@ -169,15 +140,7 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
                 let f = stack
                     .pop()
                     .ok_or_else(|| err(name, "REDUCE without callable"))?;
-                let obj = match (&f, &args) {
-                    (Obj::Global(g), _) if g.ends_with("_reconstruct") => Obj::PendingArray,
-                    (Obj::Global(g), Obj::Tuple(a)) if g == "numpy.dtype" => match a.first() {
-                        Some(Obj::Str(s)) => Obj::Dtype(s.clone()),
-                        _ => return Err(err(name, "numpy.dtype without a type string")),
-                    },
-                    _ => return Err(err(name, format!("unsupported REDUCE of {f:?}"))),
-                };
-                stack.push(obj);
+                stack.push(reduce(name, &f, &args)?);
             }
             b'b' => {
                 let state = stack
@@ -186,52 +149,7 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
                 let target = stack
                     .pop()
                     .ok_or_else(|| err(name, "BUILD without object"))?;
-                let built = match target {
-                    Obj::Dtype(d) => Obj::Dtype(d),
-                    Obj::PendingArray => {
-                        let Obj::Tuple(st) = state else {
-                            return Err(err(name, "array state is not a tuple"));
-                        };
-                        let (shape, dtype, fortran, raw) = match st.as_slice() {
-                            [_, Obj::Tuple(shape), Obj::Dtype(d), Obj::Bool(f), Obj::Bytes(raw)] => {
-                                (shape, d, *f, raw)
-                            }
-                            _ => return Err(err(name, "unexpected ndarray state")),
-                        };
-                        if dtype != "f4" || fortran {
-                            return Err(err(
-                                name,
-                                format!("only C-order float32 arrays are supported, got {dtype}"),
-                            ));
-                        }
-                        let shape: Vec<usize> = shape
-                            .iter()
-                            .map(|o| match o {
-                                Obj::Int(i) if *i >= 0 => Ok(*i as usize),
-                                _ => Err(err(name, "bad array shape")),
-                            })
-                            .collect::<Result<_>>()?;
-                        let n = shape
-                            .iter()
-                            .try_fold(1usize, |a, &d| a.checked_mul(d))
-                            .and_then(|n| n.checked_mul(4))
-                            .ok_or_else(|| err(name, format!("array shape {shape:?} overflows")))?
-                            / 4;
-                        if raw.len() != 4 * n {
-                            return Err(err(
-                                name,
-                                format!("array of shape {shape:?} has {} bytes", raw.len()),
-                            ));
-                        }
-                        let data = raw
-                            .chunks_exact(4)
-                            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                            .collect();
-                        Obj::Array(Array { shape, data })
-                    }
-                    other => return Err(err(name, format!("unsupported BUILD of {other:?}"))),
-                };
-                stack.push(built);
+                stack.push(build(name, target, state)?);
             }
             b's' => {
                 let v = stack.pop().ok_or_else(|| err(name, "SETITEM"))?;
@@ -265,34 +183,121 @@ pub fn parse_ckpt(name: &str, bytes: &[u8]) -> Result<HashMap<String, Array>> {
     }
     let root = stack.pop().ok_or_else(|| err(name, "empty pickle"))?;
     let mut out = HashMap::new();
-    fn walk(prefix: &str, o: Obj, out: &mut HashMap<String, Array>, name: &str) -> Result<()> {
-        match o {
-            Obj::Dict(items) => {
-                for (k, v) in items {
-                    let Obj::Str(k) = k else {
-                        return Err(err(name, "non-string dict key"));
-                    };
-                    let p = if prefix.is_empty() {
-                        k
-                    } else {
-                        format!("{prefix}/{k}")
-                    };
-                    walk(&p, v, out, name)?;
-                }
-                Ok(())
-            }
-            Obj::Array(a) => {
-                out.insert(prefix.to_string(), a);
-                Ok(())
-            }
-            other => Err(err(
-                name,
-                format!("`{prefix}` holds {other:?}, not an array"),
-            )),
-        }
-    }
     walk("", root, &mut out, name)?;
     Ok(out)
+}
+
+/// GLOBAL: the module and name lines (one cut short by the end is an error); only numpy's
+/// array reconstruction is allowed, nothing that runs code.
+fn global(name: &str, bytes: &[u8], pos: &mut usize) -> Result<Obj> {
+    let mut line = || -> Result<String> {
+        let rest = bytes.get(*pos..).unwrap_or_default();
+        let n = rest
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| err(name, format!("GLOBAL at byte {} is cut short", *pos)))?;
+        let s = String::from_utf8_lossy(&rest[..n]).into_owned();
+        *pos += n + 1;
+        Ok(s)
+    };
+    let g = format!("{}.{}", line()?, line()?);
+    match g.as_str() {
+        "numpy.core.multiarray._reconstruct"
+        | "numpy._core.multiarray._reconstruct"
+        | "numpy.ndarray"
+        | "numpy.dtype" => Ok(Obj::Global(g)),
+        other => Err(err(name, format!("refusing pickle global `{other}`"))),
+    }
+}
+
+/// REDUCE of an allowed global: an array to be built, or a dtype.
+fn reduce(name: &str, f: &Obj, args: &Obj) -> Result<Obj> {
+    Ok(match (f, args) {
+        (Obj::Global(g), _) if g.ends_with("_reconstruct") => Obj::PendingArray,
+        (Obj::Global(g), Obj::Tuple(a)) if g == "numpy.dtype" => match a.first() {
+            Some(Obj::Str(s)) => Obj::Dtype(s.clone()),
+            _ => return Err(err(name, "numpy.dtype without a type string")),
+        },
+        _ => return Err(err(name, format!("unsupported REDUCE of {f:?}"))),
+    })
+}
+
+/// BUILD: a dtype keeps its type string; an array takes its state `(version, shape, dtype,
+/// fortran, raw bytes)`, C-order float32 only, its size checked against the bytes.
+fn build(name: &str, target: Obj, state: Obj) -> Result<Obj> {
+    match target {
+        Obj::Dtype(d) => Ok(Obj::Dtype(d)),
+        Obj::PendingArray => {
+            let Obj::Tuple(st) = state else {
+                return Err(err(name, "array state is not a tuple"));
+            };
+            let (shape, dtype, fortran, raw) = match st.as_slice() {
+                [_, Obj::Tuple(shape), Obj::Dtype(d), Obj::Bool(f), Obj::Bytes(raw)] => {
+                    (shape, d, *f, raw)
+                }
+                _ => return Err(err(name, "unexpected ndarray state")),
+            };
+            if dtype != "f4" || fortran {
+                return Err(err(
+                    name,
+                    format!("only C-order float32 arrays are supported, got {dtype}"),
+                ));
+            }
+            let shape: Vec<usize> = shape
+                .iter()
+                .map(|o| match o {
+                    Obj::Int(i) if *i >= 0 => Ok(*i as usize),
+                    _ => Err(err(name, "bad array shape")),
+                })
+                .collect::<Result<_>>()?;
+            let n = shape
+                .iter()
+                .try_fold(1usize, |a, &d| a.checked_mul(d))
+                .and_then(|n| n.checked_mul(4))
+                .ok_or_else(|| err(name, format!("array shape {shape:?} overflows")))?
+                / 4;
+            if raw.len() != 4 * n {
+                return Err(err(
+                    name,
+                    format!("array of shape {shape:?} has {} bytes", raw.len()),
+                ));
+            }
+            let data = raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            Ok(Obj::Array(Array { shape, data }))
+        }
+        other => Err(err(name, format!("unsupported BUILD of {other:?}"))),
+    }
+}
+
+/// The dict tree as `"a/b/c" -> array`.
+fn walk(prefix: &str, o: Obj, out: &mut HashMap<String, Array>, name: &str) -> Result<()> {
+    match o {
+        Obj::Dict(items) => {
+            for (k, v) in items {
+                let Obj::Str(k) = k else {
+                    return Err(err(name, "non-string dict key"));
+                };
+                let p = if prefix.is_empty() {
+                    k
+                } else {
+                    format!("{prefix}/{k}")
+                };
+                walk(&p, v, out, name)?;
+            }
+            Ok(())
+        }
+        Obj::Array(a) => {
+            out.insert(prefix.to_string(), a);
+            Ok(())
+        }
+        other => Err(err(
+            name,
+            format!("`{prefix}` holds {other:?}, not an array"),
+        )),
+    }
 }
 
 #[cfg(test)]

@@ -192,6 +192,78 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
             "the `vertex` element has a list property; 3DGS files have none".into(),
         ));
     }
+    let Columns {
+        pos,
+        dc,
+        opac,
+        scl,
+        rot,
+        rest,
+        degree,
+    } = columns(path, vertex)?;
+    let n = vertex.count;
+    let np = vertex.props.len();
+    let rows = match h.format {
+        PlyFormat::Ascii => ascii_rows(path, bytes, &h, vi)?,
+        PlyFormat::BinaryLittleEndian | PlyFormat::BinaryBigEndian => {
+            binary_rows(path, bytes, &h, vi)?
+        }
+    };
+    let get = |r: usize, c: usize| -> Result<f32> {
+        let v = rows[r * np + c] as f32;
+        if !v.is_finite() {
+            return Err(err(format!(
+                "vertex {r}: property `{}` is not finite ({v})",
+                vertex.props[c].0
+            )));
+        }
+        Ok(v)
+    };
+    let k = num_sh_coeffs(degree);
+    let mut g = Gaussians {
+        means: Vec::with_capacity(3 * n),
+        quats_wxyz: Vec::with_capacity(4 * n),
+        log_scales: Vec::with_capacity(3 * n),
+        opacity_logits: Vec::with_capacity(n),
+        sh: vec![0.0; n * k * 3],
+        sh_degree: degree,
+    };
+    for r in 0..n {
+        for &c in &pos {
+            g.means.push(get(r, c)?);
+        }
+        for &c in &rot {
+            g.quats_wxyz.push(get(r, c)?);
+        }
+        for &c in &scl {
+            g.log_scales.push(get(r, c)?);
+        }
+        g.opacity_logits.push(get(r, opac)?);
+        for ch in 0..3 {
+            g.sh[r * k * 3 + ch] = get(r, dc[ch])?;
+            for kk in 1..k {
+                let (_, col) = rest[ch * (k - 1) + (kk - 1)];
+                g.sh[r * k * 3 + kk * 3 + ch] = get(r, col)?;
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// Where the INRIA properties sit in a vertex row, and the SH degree their count gives.
+struct Columns {
+    pos: [usize; 3],
+    dc: [usize; 3],
+    opac: usize,
+    scl: [usize; 3],
+    rot: [usize; 4],
+    /// `(k, column)` of `f_rest_k`, sorted by `k`.
+    rest: Vec<(usize, usize)>,
+    degree: usize,
+}
+
+fn columns(path: &Path, vertex: &Element) -> Result<Columns> {
+    let err = |m: String| SplatError::file(path, m);
     let index: HashMap<&str, usize> = vertex
         .props
         .iter()
@@ -239,138 +311,114 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
                 rest.len()
             ))
         })?;
-    let n = vertex.count;
-    let np = vertex.props.len();
-    // Decode the vertex rows into f64 values, allocated only once the body is known to hold
-    // them (a header's count is not trusted).
-    let mut rows: Vec<f64>;
-    match h.format {
-        PlyFormat::Ascii => {
-            let text = std::str::from_utf8(&bytes[h.body_start..])
-                .map_err(|_| err("ASCII body is not valid text".into()))?;
-            let mut toks = text.split_ascii_whitespace();
-            // Elements before the vertex element would have to be skipped token by token.
-            let mut skip = 0usize;
-            for e in &h.elements[..vi] {
-                if e.has_list {
-                    return Err(err(format!(
-                        "element `{}` with list properties precedes `vertex`",
-                        e.name
-                    )));
-                }
-                skip += e.count * e.props.len();
-            }
-            for _ in 0..skip {
-                toks.next();
-            }
-            // An ASCII value takes at least one character and a separator.
-            let body = bytes.len().saturating_sub(h.body_start);
-            if n.checked_mul(2 * np).is_none_or(|need| need > body + 1) {
-                return Err(err(format!(
-                    "truncated (or a lying header): the header claims {n} vertices of {np} values, \
-                     the body has {body} bytes"
-                )));
-            }
-            rows = vec![0f64; n * np];
-            for r in 0..n {
-                for (c, (name, _)) in vertex.props.iter().enumerate() {
-                    let t = toks.next().ok_or_else(|| {
-                        err(format!(
-                            "truncated: vertex {r} of {n} has no value for property `{name}`"
-                        ))
-                    })?;
-                    rows[r * np + c] = t.parse::<f64>().map_err(|_| {
-                        err(format!(
-                            "vertex {r}: property `{name}` has an unparsable value `{t}`"
-                        ))
-                    })?;
-                }
-            }
-        }
-        PlyFormat::BinaryLittleEndian | PlyFormat::BinaryBigEndian => {
-            let big = h.format == PlyFormat::BinaryBigEndian;
-            let mut off = h.body_start;
-            for e in &h.elements[..vi] {
-                if e.has_list {
-                    return Err(err(format!(
-                        "element `{}` with list properties precedes `vertex`",
-                        e.name
-                    )));
-                }
-                off += e.count * e.props.iter().map(|p| p.1.size()).sum::<usize>();
-            }
-            let row_bytes: usize = vertex.props.iter().map(|p| p.1.size()).sum();
-            let need_bytes = n.saturating_mul(row_bytes);
-            let have = bytes.len().saturating_sub(off);
-            if have < need_bytes {
-                let r = have / row_bytes.max(1);
-                let mut col_off = have - r * row_bytes;
-                let mut prop = vertex
-                    .props
-                    .first()
-                    .map(|p| p.0.clone())
-                    .unwrap_or_default();
-                for (name, t) in &vertex.props {
-                    if col_off < t.size() {
-                        prop = name.clone();
-                        break;
-                    }
-                    col_off -= t.size();
-                }
-                return Err(err(format!(
-                    "truncated: {n} vertices need {need_bytes} bytes after the header, the file has {have}; \
-                     vertex {r} ends inside property `{prop}`"
-                )));
-            }
-            rows = vec![0f64; n * np];
-            for r in 0..n {
-                let mut o = off + r * row_bytes;
-                for (c, (_, t)) in vertex.props.iter().enumerate() {
-                    rows[r * np + c] = t.read(&bytes[o..], big);
-                    o += t.size();
-                }
-            }
-        }
-    }
-    let get = |r: usize, c: usize| -> Result<f32> {
-        let v = rows[r * np + c] as f32;
-        if !v.is_finite() {
+    Ok(Columns {
+        pos,
+        dc,
+        opac,
+        scl,
+        rot,
+        rest,
+        degree,
+    })
+}
+
+/// The vertex rows of an ASCII body as f64 `[n, props]`, allocated only once the body can
+/// hold them (a header's count is not trusted).
+fn ascii_rows(path: &Path, bytes: &[u8], h: &Header, vi: usize) -> Result<Vec<f64>> {
+    let err = |m: String| SplatError::file(path, m);
+    let vertex = &h.elements[vi];
+    let (n, np) = (vertex.count, vertex.props.len());
+    let text = std::str::from_utf8(&bytes[h.body_start..])
+        .map_err(|_| err("ASCII body is not valid text".into()))?;
+    let mut toks = text.split_ascii_whitespace();
+    // Elements before the vertex element would have to be skipped token by token.
+    let mut skip = 0usize;
+    for e in &h.elements[..vi] {
+        if e.has_list {
             return Err(err(format!(
-                "vertex {r}: property `{}` is not finite ({v})",
-                vertex.props[c].0
+                "element `{}` with list properties precedes `vertex`",
+                e.name
             )));
         }
-        Ok(v)
-    };
-    let k = num_sh_coeffs(degree);
-    let mut g = Gaussians {
-        means: Vec::with_capacity(3 * n),
-        quats_wxyz: Vec::with_capacity(4 * n),
-        log_scales: Vec::with_capacity(3 * n),
-        opacity_logits: Vec::with_capacity(n),
-        sh: vec![0.0; n * k * 3],
-        sh_degree: degree,
-    };
+        skip += e.count * e.props.len();
+    }
+    for _ in 0..skip {
+        toks.next();
+    }
+    // An ASCII value takes at least one character and a separator.
+    let body = bytes.len().saturating_sub(h.body_start);
+    if n.checked_mul(2 * np).is_none_or(|need| need > body + 1) {
+        return Err(err(format!(
+            "truncated (or a lying header): the header claims {n} vertices of {np} values, \
+             the body has {body} bytes"
+        )));
+    }
+    let mut rows = vec![0f64; n * np];
     for r in 0..n {
-        for &c in &pos {
-            g.means.push(get(r, c)?);
-        }
-        for &c in &rot {
-            g.quats_wxyz.push(get(r, c)?);
-        }
-        for &c in &scl {
-            g.log_scales.push(get(r, c)?);
-        }
-        g.opacity_logits.push(get(r, opac)?);
-        for ch in 0..3 {
-            g.sh[r * k * 3 + ch] = get(r, dc[ch])?;
-            for kk in 1..k {
-                let (_, col) = rest[ch * (k - 1) + (kk - 1)];
-                g.sh[r * k * 3 + kk * 3 + ch] = get(r, col)?;
-            }
+        for (c, (name, _)) in vertex.props.iter().enumerate() {
+            let t = toks.next().ok_or_else(|| {
+                err(format!(
+                    "truncated: vertex {r} of {n} has no value for property `{name}`"
+                ))
+            })?;
+            rows[r * np + c] = t.parse::<f64>().map_err(|_| {
+                err(format!(
+                    "vertex {r}: property `{name}` has an unparsable value `{t}`"
+                ))
+            })?;
         }
     }
-    Ok(g)
+    Ok(rows)
+}
+
+/// The vertex rows of a binary body as f64 `[n, props]`, its length checked first.
+fn binary_rows(path: &Path, bytes: &[u8], h: &Header, vi: usize) -> Result<Vec<f64>> {
+    let err = |m: String| SplatError::file(path, m);
+    let vertex = &h.elements[vi];
+    let (n, np) = (vertex.count, vertex.props.len());
+    let big = h.format == PlyFormat::BinaryBigEndian;
+    let mut off = h.body_start;
+    for e in &h.elements[..vi] {
+        if e.has_list {
+            return Err(err(format!(
+                "element `{}` with list properties precedes `vertex`",
+                e.name
+            )));
+        }
+        off += e.count * e.props.iter().map(|p| p.1.size()).sum::<usize>();
+    }
+    let row_bytes: usize = vertex.props.iter().map(|p| p.1.size()).sum();
+    let need_bytes = n.saturating_mul(row_bytes);
+    let have = bytes.len().saturating_sub(off);
+    if have < need_bytes {
+        let r = have / row_bytes.max(1);
+        let mut col_off = have - r * row_bytes;
+        let mut prop = vertex
+            .props
+            .first()
+            .map(|p| p.0.clone())
+            .unwrap_or_default();
+        for (name, t) in &vertex.props {
+            if col_off < t.size() {
+                prop = name.clone();
+                break;
+            }
+            col_off -= t.size();
+        }
+        return Err(err(format!(
+            "truncated: {n} vertices need {need_bytes} bytes after the header, the file has {have}; \
+             vertex {r} ends inside property `{prop}`"
+        )));
+    }
+    let mut rows = vec![0f64; n * np];
+    for r in 0..n {
+        let mut o = off + r * row_bytes;
+        for (c, (_, t)) in vertex.props.iter().enumerate() {
+            rows[r * np + c] = t.read(&bytes[o..], big);
+            o += t.size();
+        }
+    }
+    Ok(rows)
 }
 
 /// The INRIA property names in file order for an SH degree.
