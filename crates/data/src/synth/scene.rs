@@ -58,159 +58,169 @@ impl Terrain {
 
 /// The static scene of a preset and its terrain.
 pub fn build(preset: Preset, seed: u64, rng: &mut ChaCha8Rng) -> (Builder, Terrain) {
-    let mut b = Builder::default();
     match preset {
-        Preset::Boulder => {
-            let t = Terrain {
-                seed: seed ^ 0x5eab,
-                amplitude: 0.35,
-                feature: 4.0,
-                extent: 13.0,
-                mound: None,
-            };
-            seabed(&mut b, &t, 0.11, rng, |x, y, r| {
-                // Sand with ripples and darker gravel patches.
-                let ripple = (0.5
-                    + 0.5 * ((x * 0.8 + y * 0.3) * 5.0 + 2.0 * fbm2(seed, x, y, 2)).sin())
-                    * 0.12;
-                let patch = fbm2(seed ^ 1, x / 1.5, y / 1.5, 3);
-                let sand = [0.80, 0.73, 0.58];
-                let gravel = [0.45, 0.42, 0.38];
-                let c = mix(sand, gravel, (patch * 1.5).clamp(0.0, 1.0));
-                tint(c, 0.82 + ripple + 0.10 * r)
-            });
-            for _ in 0..34 {
-                let (x, y) = scatter(rng, 11.0);
-                let s = rng.gen_range(0.35..1.1);
-                let radii = [
-                    s * rng.gen_range(0.8..1.3),
-                    s * rng.gen_range(0.7..1.1),
-                    s * rng.gen_range(0.5..0.8),
-                ];
-                let grey = rng.gen_range(0.35..0.6);
-                let warm = rng.gen_range(0.0..0.08);
-                let colour = [grey + warm, grey + warm * 0.5, grey];
-                rock(&mut b, &t, [x, y], radii, colour, 0.065, Some(ALGAE), rng);
-            }
-            for _ in 0..220 {
-                let (x, y) = scatter(rng, 12.0);
-                let s = rng.gen_range(0.06..0.18);
-                let g = rng.gen_range(0.3..0.75);
-                rock(
-                    &mut b,
-                    &t,
-                    [x, y],
-                    [s, s * 0.8, s * 0.6],
-                    [g, g * 0.95, g * 0.88],
-                    0.04,
-                    Some(ALGAE),
-                    rng,
-                );
-            }
-            (b, t)
-        }
-        Preset::Coral => {
-            let t = Terrain {
-                seed: seed ^ 0xc0a1,
-                amplitude: 0.25,
-                feature: 3.0,
-                extent: 10.0,
-                mound: Some((0.0, 0.0, 2.2, 0.9)),
-            };
-            seabed(&mut b, &t, 0.10, rng, |x, y, r| {
-                let rubble = fbm2(seed ^ 2, x / 0.8, y / 0.8, 3);
-                let sand = [0.86, 0.80, 0.66];
-                let reef = [0.55, 0.47, 0.40];
-                let d = (x * x + y * y).sqrt();
-                let c = mix(sand, reef, ((2.8 - d) * 0.6 + rubble * 0.5).clamp(0.0, 1.0));
-                tint(c, 0.85 + 0.15 * r)
-            });
-            let palette = [
-                [0.95, 0.45, 0.55],
-                [0.98, 0.60, 0.25],
-                [0.65, 0.40, 0.85],
-                [0.95, 0.85, 0.35],
-                [0.40, 0.80, 0.75],
-                [0.90, 0.30, 0.30],
-            ];
-            for k in 0..46 {
-                let ang = rng.gen_range(0.0..std::f64::consts::TAU);
-                let rad = 2.6 * rng.gen::<f64>().sqrt();
-                let (x, y) = (rad * ang.cos(), rad * ang.sin());
-                let base = [x, y, t.height(x, y) - 0.02];
-                let c = palette[k % palette.len()];
-                if k % 3 == 2 {
-                    mound_coral(&mut b, base, rng.gen_range(0.2..0.45), c, seed + k as u64);
-                } else {
-                    branching_coral(&mut b, base, c, rng);
-                }
-            }
-            for _ in 0..12 {
-                let (x, y) = scatter(rng, 8.0);
-                let s = rng.gen_range(0.3..0.7);
-                let g = rng.gen_range(0.45..0.65);
-                rock(
-                    &mut b,
-                    &t,
-                    [x, y],
-                    [s, s * 0.9, s * 0.6],
-                    [g, g * 0.9, g * 0.8],
-                    0.06,
-                    Some(ALGAE),
-                    rng,
-                );
-            }
-            (b, t)
-        }
-        Preset::Deepsea => {
-            let t = Terrain {
-                seed: seed ^ 0xdee9,
-                amplitude: 0.5,
-                feature: 5.0,
-                extent: 12.0,
-                mound: None,
-            };
-            seabed(&mut b, &t, 0.11, rng, |x, y, r| {
-                let m = fbm2(seed ^ 3, x / 2.0, y / 2.0, 4);
-                let mud = [0.36, 0.33, 0.30];
-                let pale = [0.55, 0.52, 0.46];
-                let c = mix(mud, pale, (0.5 + 0.8 * m).clamp(0.0, 1.0));
-                tint(c, 0.8 + 0.2 * r)
-            });
-            for _ in 0..26 {
-                let (x, y) = scatter(rng, 10.0);
-                let s = rng.gen_range(0.25..0.9);
-                let g = rng.gen_range(0.2..0.35);
-                rock(
-                    &mut b,
-                    &t,
-                    [x, y],
-                    [s * 1.2, s, s * 0.7],
-                    [g, g, g * 1.05],
-                    0.065,
-                    None,
-                    rng,
-                );
-            }
-            for k in 0..40 {
-                let (x, y) = scatter(rng, 9.0);
-                let base = [x, y, t.height(x, y) - 0.02];
-                let c = if k % 2 == 0 {
-                    [0.92, 0.90, 0.82]
-                } else {
-                    [0.95, 0.65, 0.45]
-                };
-                sponge(
-                    &mut b,
-                    base,
-                    rng.gen_range(0.25..0.7),
-                    rng.gen_range(0.05..0.12),
-                    c,
-                );
-            }
-            (b, t)
+        Preset::Boulder => boulder(seed, rng),
+        Preset::Coral => coral(seed, rng),
+        Preset::Deepsea => deepsea(seed, rng),
+    }
+}
+
+/// The boulder preset's static scene and terrain.
+fn boulder(seed: u64, rng: &mut ChaCha8Rng) -> (Builder, Terrain) {
+    let mut b = Builder::default();
+    let t = Terrain {
+        seed: seed ^ 0x5eab,
+        amplitude: 0.35,
+        feature: 4.0,
+        extent: 13.0,
+        mound: None,
+    };
+    seabed(&mut b, &t, 0.11, rng, |x, y, r| {
+        // Sand with ripples and darker gravel patches.
+        let ripple =
+            (0.5 + 0.5 * ((x * 0.8 + y * 0.3) * 5.0 + 2.0 * fbm2(seed, x, y, 2)).sin()) * 0.12;
+        let patch = fbm2(seed ^ 1, x / 1.5, y / 1.5, 3);
+        let sand = [0.80, 0.73, 0.58];
+        let gravel = [0.45, 0.42, 0.38];
+        let c = mix(sand, gravel, (patch * 1.5).clamp(0.0, 1.0));
+        tint(c, 0.82 + ripple + 0.10 * r)
+    });
+    for _ in 0..34 {
+        let (x, y) = scatter(rng, 11.0);
+        let s = rng.gen_range(0.35..1.1);
+        let radii = [
+            s * rng.gen_range(0.8..1.3),
+            s * rng.gen_range(0.7..1.1),
+            s * rng.gen_range(0.5..0.8),
+        ];
+        let grey = rng.gen_range(0.35..0.6);
+        let warm = rng.gen_range(0.0..0.08);
+        let colour = [grey + warm, grey + warm * 0.5, grey];
+        rock(&mut b, &t, [x, y], radii, colour, 0.065, Some(ALGAE), rng);
+    }
+    for _ in 0..220 {
+        let (x, y) = scatter(rng, 12.0);
+        let s = rng.gen_range(0.06..0.18);
+        let g = rng.gen_range(0.3..0.75);
+        rock(
+            &mut b,
+            &t,
+            [x, y],
+            [s, s * 0.8, s * 0.6],
+            [g, g * 0.95, g * 0.88],
+            0.04,
+            Some(ALGAE),
+            rng,
+        );
+    }
+    (b, t)
+}
+
+/// The coral preset's static scene and terrain.
+fn coral(seed: u64, rng: &mut ChaCha8Rng) -> (Builder, Terrain) {
+    let mut b = Builder::default();
+    let t = Terrain {
+        seed: seed ^ 0xc0a1,
+        amplitude: 0.25,
+        feature: 3.0,
+        extent: 10.0,
+        mound: Some((0.0, 0.0, 2.2, 0.9)),
+    };
+    seabed(&mut b, &t, 0.10, rng, |x, y, r| {
+        let rubble = fbm2(seed ^ 2, x / 0.8, y / 0.8, 3);
+        let sand = [0.86, 0.80, 0.66];
+        let reef = [0.55, 0.47, 0.40];
+        let d = (x * x + y * y).sqrt();
+        let c = mix(sand, reef, ((2.8 - d) * 0.6 + rubble * 0.5).clamp(0.0, 1.0));
+        tint(c, 0.85 + 0.15 * r)
+    });
+    let palette = [
+        [0.95, 0.45, 0.55],
+        [0.98, 0.60, 0.25],
+        [0.65, 0.40, 0.85],
+        [0.95, 0.85, 0.35],
+        [0.40, 0.80, 0.75],
+        [0.90, 0.30, 0.30],
+    ];
+    for k in 0..46 {
+        let ang = rng.gen_range(0.0..std::f64::consts::TAU);
+        let rad = 2.6 * rng.gen::<f64>().sqrt();
+        let (x, y) = (rad * ang.cos(), rad * ang.sin());
+        let base = [x, y, t.height(x, y) - 0.02];
+        let c = palette[k % palette.len()];
+        if k % 3 == 2 {
+            mound_coral(&mut b, base, rng.gen_range(0.2..0.45), c, seed + k as u64);
+        } else {
+            branching_coral(&mut b, base, c, rng);
         }
     }
+    for _ in 0..12 {
+        let (x, y) = scatter(rng, 8.0);
+        let s = rng.gen_range(0.3..0.7);
+        let g = rng.gen_range(0.45..0.65);
+        rock(
+            &mut b,
+            &t,
+            [x, y],
+            [s, s * 0.9, s * 0.6],
+            [g, g * 0.9, g * 0.8],
+            0.06,
+            Some(ALGAE),
+            rng,
+        );
+    }
+    (b, t)
+}
+
+/// The deepsea preset's static scene and terrain.
+fn deepsea(seed: u64, rng: &mut ChaCha8Rng) -> (Builder, Terrain) {
+    let mut b = Builder::default();
+    let t = Terrain {
+        seed: seed ^ 0xdee9,
+        amplitude: 0.5,
+        feature: 5.0,
+        extent: 12.0,
+        mound: None,
+    };
+    seabed(&mut b, &t, 0.11, rng, |x, y, r| {
+        let m = fbm2(seed ^ 3, x / 2.0, y / 2.0, 4);
+        let mud = [0.36, 0.33, 0.30];
+        let pale = [0.55, 0.52, 0.46];
+        let c = mix(mud, pale, (0.5 + 0.8 * m).clamp(0.0, 1.0));
+        tint(c, 0.8 + 0.2 * r)
+    });
+    for _ in 0..26 {
+        let (x, y) = scatter(rng, 10.0);
+        let s = rng.gen_range(0.25..0.9);
+        let g = rng.gen_range(0.2..0.35);
+        rock(
+            &mut b,
+            &t,
+            [x, y],
+            [s * 1.2, s, s * 0.7],
+            [g, g, g * 1.05],
+            0.065,
+            None,
+            rng,
+        );
+    }
+    for k in 0..40 {
+        let (x, y) = scatter(rng, 9.0);
+        let base = [x, y, t.height(x, y) - 0.02];
+        let c = if k % 2 == 0 {
+            [0.92, 0.90, 0.82]
+        } else {
+            [0.95, 0.65, 0.45]
+        };
+        sponge(
+            &mut b,
+            base,
+            rng.gen_range(0.25..0.7),
+            rng.gen_range(0.05..0.12),
+            c,
+        );
+    }
+    (b, t)
 }
 
 fn scatter(rng: &mut ChaCha8Rng, r: f64) -> (f64, f64) {
