@@ -288,6 +288,16 @@ impl Sequence {
         })
     }
 
+    /// The depth open water renders at: `depth.water_depth` of sequence.json, else 100 (the
+    /// synthetic data's convention, docs/DATASET.md).
+    pub fn water_depth(&self) -> f32 {
+        self.meta
+            .depth
+            .as_ref()
+            .and_then(|d| d.water_depth)
+            .unwrap_or(100.0) as f32
+    }
+
     /// Number of frames.
     pub fn len(&self) -> usize {
         self.meta.frames.len()

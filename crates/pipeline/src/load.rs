@@ -62,12 +62,7 @@ pub fn load(dir: &Path) -> Result<Loaded> {
         .poses
         .clone()
         .ok_or_else(|| bad(dir, "no poses (poses/tum.txt)"))?;
-    let water_depth = seq
-        .meta
-        .depth
-        .as_ref()
-        .and_then(|d| d.water_depth)
-        .unwrap_or(100.0) as f32;
+    let water_depth = seq.water_depth();
     let read_set = |p: &Path| -> Result<GaussianSet> {
         let g = nemosplat_splat::ply::read_ply(p)?;
         Ok(GaussianSet::from_splat(&g))

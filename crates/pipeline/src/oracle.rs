@@ -366,12 +366,7 @@ pub fn build(
     cfg: &OracleConfig,
 ) -> Result<(Scene4D, Vec<crate::outputs::FrameMaps>, Option<FitReport>)> {
     let (w, h) = (gt.meta.width, gt.meta.height);
-    let water_depth = gt
-        .meta
-        .depth
-        .as_ref()
-        .and_then(|d| d.water_depth)
-        .unwrap_or(100.0) as f32;
+    let water_depth = gt.water_depth();
     let c = raw_channels(0);
     let mut asm = SceneAssembler::new(0, FusePolicy::AtEnd, Some(cfg.voxel_size));
     let mut truth = Vec::with_capacity(gt.len());
