@@ -11,6 +11,9 @@
 //! with fixed-width, branch-free lane loops; `simd::multiversion!` compiles them per instruction
 //! set with identical results.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+
 use crate::project::{Projected, ALPHA_THRESHOLD};
 use crate::scalar::Real;
 use rayon::prelude::*;
@@ -416,7 +419,9 @@ fn eval_block<T: Real>(
 }
 
 /// One splat composited front to back over one block (gsplat's loop body per lane, written with
-/// selects). Returns the number of lanes that hit the transmittance stop.
+/// selects). Returns the number of lanes that hit the transmittance stop. The block's state is
+/// copied into locals and the body is cut into short single-purpose lane loops: written as one
+/// loop over `o`'s fields, LLVM kept it scalar with branches (about 400 cycles a block on AVX2).
 #[inline(always)]
 fn composite_block<T: Real>(
     s: &Splat2d<T>,
@@ -430,39 +435,64 @@ fn composite_block<T: Real>(
     let t_stop = T::c(T_STOP);
     let half = T::c(0.5);
     let zero = T::zero();
-    let mut stops = 0u32;
+    let one = T::one();
+    let t0 = o.t;
+    // Lane masks as all-ones / zero words, so every loop below is a plain select.
+    let mut ok = [0u32; LANES];
+    let mut next_t = [zero; LANES];
     for k in 0..LANES {
-        let sg = sig[k];
         let raw = s.opac * vis[k];
         let alpha = if raw > amax { amax } else { raw };
-        let ok = (o.done[k] == 0) & (sg >= zero) & (sg <= s.sigma_cut) & (alpha >= thr);
-        let t0 = o.t[k];
-        let next_t = t0 * (T::one() - alpha);
-        let stop = ok & (next_t <= t_stop);
-        let contrib = ok & !stop;
-        o.done[k] |= stop as u32;
-        stops += stop as u32;
-        let w = if contrib { alpha * t0 } else { zero };
-        o.r[k] = o.r[k] + s.col[0] * w;
-        o.g[k] = o.g[k] + s.col[1] * w;
-        o.b[k] = o.b[k] + s.col[2] * w;
-        o.d[k] = o.d[k] + s.z * w;
-        let crosses = ok & (t0 > half) & (next_t <= half);
-        o.med[k] = if crosses { s.z } else { o.med[k] };
-        o.t[k] = if contrib { next_t } else { t0 };
-        o.n_contrib[k] += contrib as u32;
-        o.last[k] = if contrib { li1 } else { o.last[k] };
+        let pass = (o.done[k] == 0) & (sig[k] >= zero) & (sig[k] <= s.sigma_cut) & (alpha >= thr);
+        ok[k] = if pass { u32::MAX } else { 0 };
+        next_t[k] = t0[k] * (one - alpha);
+    }
+    let mut stop = [0u32; LANES];
+    let mut contrib = [0u32; LANES];
+    let mut w = [zero; LANES];
+    for k in 0..LANES {
+        let raw = s.opac * vis[k];
+        let alpha = if raw > amax { amax } else { raw };
+        stop[k] = ok[k] & if next_t[k] <= t_stop { u32::MAX } else { 0 };
+        contrib[k] = ok[k] & !stop[k];
+        w[k] = if contrib[k] != 0 { alpha * t0[k] } else { zero };
+    }
+    let feat = [s.col[0], s.col[1], s.col[2], s.z];
+    let mut acc = [o.r, o.g, o.b, o.d];
+    for (c, &f) in feat.iter().enumerate() {
+        for k in 0..LANES {
+            acc[c][k] = acc[c][k] + f * w[k];
+        }
+    }
+    [o.r, o.g, o.b, o.d] = acc;
+    let mut med = o.med;
+    let mut t = t0;
+    for k in 0..LANES {
+        let crosses = (ok[k] != 0) & (t0[k] > half) & (next_t[k] <= half);
+        med[k] = if crosses { s.z } else { med[k] };
+        t[k] = if contrib[k] != 0 { next_t[k] } else { t0[k] };
+    }
+    o.med = med;
+    o.t = t;
+    let mut stops = 0u32;
+    for k in 0..LANES {
+        o.done[k] |= stop[k] & 1;
+        o.n_contrib[k] += contrib[k] & 1;
+        o.last[k] = if contrib[k] != 0 { li1 } else { o.last[k] };
+        stops += stop[k] & 1;
     }
     o.n_live -= stops;
     stops
 }
 
 /// Forward pass of one tile (inlined into each instruction-set variant, see `simd`).
+/// `composite` is [`composite_block`] or an instruction-set copy of it with the same bits.
 #[inline(always)]
 fn forward_tile<T: Real>(
     seg: &[Splat2d<T>],
     (x0, x1, y0, y1): (usize, usize, usize, usize),
     bpr: usize,
+    composite: impl Fn(&Splat2d<T>, &[T; LANES], &[T; LANES], u32, &mut FwdBlock<T>) -> u32,
 ) -> Vec<FwdBlock<T>> {
     let tw = x1 - x0;
     let th = y1 - y0;
@@ -499,7 +529,7 @@ fn forward_tile<T: Real>(
                 }
                 let base = T::c((x0 + blk * LANES) as f64) + half;
                 let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
-                n_done += composite_block(s, &sig, &vis, li as u32 + 1, &mut blocks[bi]) as usize;
+                n_done += composite(s, &sig, &vis, li as u32 + 1, &mut blocks[bi]) as usize;
             },
         );
         if n_done == n_px {
@@ -513,8 +543,33 @@ crate::simd::multiversion! {
     avx512,
     /// [`forward_tile`] in the best instruction set of the CPU (same operations, same bits).
     fn forward_tile_best<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
-        forward_tile(seg, rect, bpr)
+        forward_tile(seg, rect, bpr, composite_block)
     }
+}
+
+/// The forward tile kernel at the CPU's level: for `f32` on AVX2 and above, the hand-written
+/// AVX2 compositing of [`avx2`] (same operations, same bits); otherwise [`forward_tile_best`].
+/// `seg` is a `Vec` because only a sized type can be asked whether it holds `f32`.
+#[allow(clippy::ptr_arg)]
+fn forward_tile_dispatch<T: Real>(
+    seg: &Vec<Splat2d<T>>,
+    rect: (usize, usize, usize, usize),
+    bpr: usize,
+) -> Vec<FwdBlock<T>> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::level() >= crate::simd::Level::Avx2 {
+        let any: &dyn std::any::Any = seg;
+        if let Some(seg32) = any.downcast_ref::<Vec<Splat2d<f32>>>() {
+            // SAFETY: `level` detected AVX2 on this CPU.
+            #[allow(unsafe_code)]
+            let out = unsafe { avx2::forward_tile_f32(seg32, rect, bpr) };
+            let boxed: Box<dyn std::any::Any> = Box::new(out);
+            if let Ok(out) = boxed.downcast::<Vec<FwdBlock<T>>>() {
+                return *out;
+            }
+        }
+    }
+    forward_tile_best(seg, rect, bpr)
 }
 
 /// Composites every tile front to back, in parallel over tile rows, each writing its own band
@@ -549,7 +604,7 @@ pub(crate) fn rasterize_forward<T: Real>(
                 for tx in 0..bins.tiles_x {
                     let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
                     let seg = &lists.splats[tx];
-                    let blocks = forward_tile_best(seg, rect, bpr);
+                    let blocks = forward_tile_dispatch(seg, rect, bpr);
                     let (x0, x1, y0, y1) = rect;
                     for py in y0..y1 {
                         for px in x0..x1 {

@@ -54,14 +54,13 @@ pub fn exp_f32(x: f32) -> f32 {
     // saturating float-to-int cast, which would stop the loop from vectorising.
     let ni = v.to_bits() as i32 - 0x4B40_0000;
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 / 5040.0;
-    let p = p * r + 1.0 / 720.0;
-    let p = p * r + 1.0 / 120.0;
-    let p = p * r + 1.0 / 24.0;
-    let p = p * r + 1.0 / 6.0;
-    let p = p * r + 0.5;
-    let p = p * r + 1.0;
-    let p = p * r + 1.0;
+    // Estrin's scheme: the same polynomial in 4 dependent steps instead of Horner's 14, so
+    // the lane loops that call this are not bound by the latency of one long chain.
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let lo = (1.0 + r) + r2 * (0.5 + r * (1.0 / 6.0));
+    let hi = (1.0 / 24.0 + r * (1.0 / 120.0)) + r2 * (1.0 / 720.0 + r * (1.0 / 5040.0));
+    let p = lo + r4 * hi;
     let scale = f32::from_bits(((ni + 127) as u32) << 23);
     p * scale
 }
