@@ -587,6 +587,7 @@ impl SequenceWriter {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "sequence".into());
+        remove_stale_staging(&parent, &name);
         let dir = parent.join(format!(".{name}.partial-{}", std::process::id()));
         if dir.exists() {
             std::fs::remove_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
@@ -771,6 +772,34 @@ impl SequenceWriter {
         }
         self.committed = true;
         Ok(dest)
+    }
+}
+
+/// Removes the staging folders (`.NAME.partial-PID`, and `.old` ones moved aside) that a killed
+/// writer of `parent/NAME` left behind: those whose process is gone. Only where `/proc` tells
+/// (Linux); elsewhere they stay, hidden, and harmless.
+fn remove_stale_staging(parent: &Path, name: &str) {
+    let proc = Path::new("/proc/self");
+    if !proc.exists() {
+        return;
+    }
+    let prefix = format!(".{name}.partial-");
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = file.strip_prefix(&prefix) else {
+            continue;
+        };
+        let pid = rest.strip_suffix(".old").unwrap_or(rest);
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            tracing::info!(path = %e.path().display(), "removing a killed run's staging folder");
+            let _ = std::fs::remove_dir_all(e.path());
+        }
     }
 }
 

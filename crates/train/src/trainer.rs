@@ -134,6 +134,11 @@ pub struct Position {
     pub stage_index: usize,
     pub step_in_stage: usize,
     pub adam_t: u64,
+    /// The tensors file of this position (`checkpoint-STEP.safetensors`, beside the json): the
+    /// json is written after it and names it, so a run killed at any moment leaves a pair that
+    /// belongs together. Runs from before it kept `checkpoint.safetensors`.
+    #[serde(default)]
+    pub tensors: Option<String>,
 }
 
 /// How a run ended.
@@ -355,6 +360,7 @@ impl Trainer {
                 stage_index: 0,
                 step_in_stage: 0,
                 adam_t: 0,
+                tensors: None,
             },
         };
         let ck = out.join("checkpoint.json");
@@ -582,15 +588,27 @@ impl Trainer {
         Ok(Some(rec))
     }
 
-    /// Writes `checkpoint.safetensors` (parameters, adapters, optimiser moments) and then
-    /// `checkpoint.json` (where the run stands), each atomically.
-    pub fn checkpoint(&self) -> Result<()> {
+    /// Writes `checkpoint-STEP.safetensors` (parameters, adapters, optimiser moments), then
+    /// `checkpoint.json` (where the run stands, naming that file), each atomically, and only
+    /// then removes the previous tensors file: `kill -9` at any point leaves a consistent pair.
+    pub fn checkpoint(&mut self) -> Result<()> {
         let mut t = self.store.tensors();
         t.extend(self.adam.state_tensors());
-        save_tensors(&self.out.join("checkpoint.safetensors"), &t)?;
+        let name = format!("checkpoint-{:08}.safetensors", self.position.global_step);
+        save_tensors(&self.out.join(&name), &t)?;
+        let previous = self.position.tensors.replace(name.clone());
         let j = serde_json::to_vec_pretty(&self.position)
             .map_err(|e| TrainError::Invalid(e.to_string()))?;
-        write_atomic(&self.out.join("checkpoint.json"), &j)
+        write_atomic(&self.out.join("checkpoint.json"), &j)?;
+        for old in previous
+            .into_iter()
+            .chain(["checkpoint.safetensors".to_string()])
+        {
+            if old != name {
+                let _ = std::fs::remove_file(self.out.join(old));
+            }
+        }
+        Ok(())
     }
 
     fn resume(&mut self) -> Result<()> {
@@ -609,7 +627,18 @@ impl Trainer {
         }
         self.position = pos.clone();
         self.enter_stage()?;
-        let tp = self.out.join("checkpoint.safetensors");
+        let tp = self
+            .out
+            .join(pos.tensors.as_deref().unwrap_or("checkpoint.safetensors"));
+        if pos.tensors.as_deref().is_some_and(|t| {
+            t.contains(['/', '\\']) || !t.starts_with("checkpoint-") || !t.ends_with(".safetensors")
+        }) {
+            return Err(TrainError::Invalid(format!(
+                "{}: tensors file {:?} is not a checkpoint-STEP.safetensors beside it",
+                jp.display(),
+                pos.tensors
+            )));
+        }
         self.store.load_values(&tp)?;
         self.settle_adapters()?;
         let file = candle_core::safetensors::load(&tp, &Device::Cpu).map_err(|e| {
