@@ -105,6 +105,13 @@ pub fn read_rgb8(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
 
 fn open_image(path: &Path) -> Result<image::DynamicImage> {
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    // The header's size is checked before the pixels are allocated: it may lie.
+    let (w, h) = image::ImageReader::new(std::io::Cursor::new(&bytes))
+        .with_guessed_format()
+        .map_err(|e| DataError::format(path, format!("cannot read image header: {e}")))?
+        .into_dimensions()
+        .map_err(|e| DataError::format(path, format!("cannot decode image: {e}")))?;
+    crate::format::check_image_size(path, w as usize, h as usize)?;
     let img = image::load_from_memory(&bytes)
         .map_err(|e| DataError::format(path, format!("cannot decode image: {e}")))?;
     if img.width() == 0 || img.height() == 0 {
@@ -249,4 +256,43 @@ pub fn read_f32_tensor(path: &Path, name: &str, shape: &[usize]) -> Result<Vec<f
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = !0u32;
+        for &b in bytes {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    (c >> 1) ^ 0xEDB8_8320
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+
+    /// A PNG whose header claims 100000 x 100000 pixels (its data is one pixel's) is refused
+    /// from the header, naming the file, before 30 GB are asked for.
+    #[test]
+    fn an_image_header_claiming_a_huge_size_is_refused_before_decoding() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.png");
+        write_rgb_png(&path, &[0.5, 0.5, 0.5], 1, 1).unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Signature (8), IHDR length (4), "IHDR" (4), width, height; the CRC covers type + data.
+        bytes[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        bytes[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32(&bytes[12..29]);
+        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let e = read_rgb8(&path).expect_err("a lying header").to_string();
+        assert!(e.contains("huge.png") && e.contains("100000x100000"), "{e}");
+    }
 }

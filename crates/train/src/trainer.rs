@@ -141,6 +141,58 @@ pub struct Position {
     pub tensors: Option<String>,
 }
 
+/// Largest LoRA rank a configuration may ask for (the `full` model's narrowest adapted width
+/// is 1024; a rank near it is no longer low-rank).
+pub const MAX_LORA_RANK: usize = 256;
+/// Longest clip and largest stride, in frames (a clip of L frames holds L renders and their
+/// gradients at once).
+pub const MAX_CLIP_FRAMES: usize = 64;
+/// Most steps a schedule may hold in all.
+pub const MAX_STEPS: usize = 100_000_000;
+
+impl TrainConfig {
+    /// Refuses a configuration whose sizes would allocate without bound (a rank, clip length or
+    /// stride read from a file may be anything) or that cannot run, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: String| {
+            Err(TrainError::Invalid(format!(
+                "training configuration: {what}"
+            )))
+        };
+        let total: usize = self
+            .stages
+            .iter()
+            .map(|s| s.steps)
+            .fold(0, usize::saturating_add);
+        if total == 0 {
+            return Err(TrainError::Invalid("the schedule has no step".into()));
+        }
+        if total > MAX_STEPS {
+            return bad(format!("{total} steps in all (at most {MAX_STEPS})"));
+        }
+        if self.lora.rank == 0 || self.lora.rank > MAX_LORA_RANK {
+            return bad(format!(
+                "lora.rank {} (1 to {MAX_LORA_RANK})",
+                self.lora.rank
+            ));
+        }
+        for (name, v) in [
+            ("clips.lengths", &self.clips.lengths),
+            ("clips.strides", &self.clips.strides),
+        ] {
+            if v.is_empty() || v.iter().any(|&x| x == 0 || x > MAX_CLIP_FRAMES) {
+                return bad(format!(
+                    "{name} {v:?} (each 1 to {MAX_CLIP_FRAMES}, at least one)"
+                ));
+            }
+        }
+        if !(self.optim.lr.is_finite() && self.optim.lr > 0.0) {
+            return bad(format!("optim.lr {} (a positive number)", self.optim.lr));
+        }
+        Ok(())
+    }
+}
+
 /// How a run ended.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunSummary {
@@ -241,9 +293,7 @@ impl Trainer {
         text: &dyn TextEncoder,
         resume: bool,
     ) -> Result<Self> {
-        if config.stages.is_empty() || config.stages.iter().all(|s| s.steps == 0) {
-            return Err(TrainError::Invalid("the schedule has no step".into()));
-        }
+        config.validate()?;
         let mut net_config = NemoSplatConfig::preset(&config.model).ok_or_else(|| {
             TrainError::Invalid(format!(
                 "unknown model configuration {:?} (tiny, small, full)",
@@ -738,4 +788,31 @@ pub fn loss_curve(log: &Path, png: &Path) -> Result<()> {
     let png_bytes = nemosplat_data::io::encode_rgb8_png(&cv.rgb, cv.width, cv.height)
         .map_err(|e| TrainError::Invalid(e.to_string()))?;
     write_atomic(png, &png_bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    /// Sizes from a configuration file are checked before anything is built from them.
+    #[test]
+    fn oversized_configurations_are_refused_naming_the_field() {
+        let ok = TrainConfig::default();
+        ok.validate().expect("the default configuration is valid");
+        type Edit = fn(&mut TrainConfig);
+        let cases: [(&str, Edit); 5] = [
+            ("lora.rank", |c| c.lora.rank = 1_000_000_000),
+            ("lora.rank", |c| c.lora.rank = 0),
+            ("clips.lengths", |c| c.clips.lengths = vec![2, 100_000]),
+            ("clips.strides", |c| c.clips.strides = vec![]),
+            ("steps in all", |c| c.stages[0].steps = usize::MAX),
+        ];
+        for (field, edit) in cases {
+            let mut c = TrainConfig::default();
+            edit(&mut c);
+            let e = c.validate().expect_err(field).to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+    }
 }
