@@ -26,13 +26,25 @@ fn s(p: &Path) -> String {
     p.to_str().unwrap().to_string()
 }
 
-fn spawn<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Child {
-    bin()
-        .args(args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
+/// A child process that is killed when dropped, so that a failing test leaves none running.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Running {
+    Running(
+        bin()
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
 }
 
 /// Waits until `cond` holds (polling every 10 ms), at most `limit`; whether it did.
@@ -48,10 +60,10 @@ fn wait_for(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
 }
 
 /// SIGKILLs `child` and reaps it; false when it had already exited.
-fn kill9(child: &mut Child) -> bool {
-    let running = child.try_wait().unwrap().is_none();
-    let _ = child.kill();
-    let _ = child.wait();
+fn kill9(child: &mut Running) -> bool {
+    let running = child.0.try_wait().unwrap().is_none();
+    let _ = child.0.kill();
+    let _ = child.0.wait();
     running
 }
 

@@ -945,7 +945,10 @@ fn backward_tile<T: Real>(
                 backward_block(s, li as u32, *dy, dx, sig, vis, &mut blocks[*bi], &mut lg);
             }
         }
-        let sum = |v: &[T; LANES]| v.iter().fold(zero, |a, &b| a + b);
+        // Pairwise, as three vector shuffle-and-add steps (a left fold is 7 dependent adds
+        // with a lane extract each, per accumulator and splat).
+        let sum =
+            |v: &[T; LANES]| ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]));
         grads[li] = SplatGrad {
             mean2d: [sum(&lg.mean[0]), sum(&lg.mean[1])],
             conic: [sum(&lg.conic[0]), sum(&lg.conic[1]), sum(&lg.conic[2])],
