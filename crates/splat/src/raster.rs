@@ -560,9 +560,15 @@ fn forward_tile_dispatch<T: Real>(
     if crate::simd::level() >= crate::simd::Level::Avx2 {
         let any: &dyn std::any::Any = seg;
         if let Some(seg32) = any.downcast_ref::<Vec<Splat2d<f32>>>() {
-            // SAFETY: `level` detected AVX2 on this CPU.
+            // SAFETY: `level` detected the features of the copy called on this CPU.
             #[allow(unsafe_code)]
-            let out = unsafe { avx2::forward_tile_f32(seg32, rect, bpr) };
+            let out = unsafe {
+                if crate::simd::level() == crate::simd::Level::Avx512 {
+                    avx2::forward_tile_f32_avx512(seg32, rect, bpr)
+                } else {
+                    avx2::forward_tile_f32(seg32, rect, bpr)
+                }
+            };
             let boxed: Box<dyn std::any::Any> = Box::new(out);
             if let Ok(out) = boxed.downcast::<Vec<FwdBlock<T>>>() {
                 return *out;

@@ -25,6 +25,23 @@ pub(super) unsafe fn forward_tile_f32(
     })
 }
 
+/// [`forward_tile_f32`] compiled for AVX-512 (the sigma and exp lane loops get its code, as the
+/// generic kernel's AVX-512 copy did; the compositing step is the same AVX2 code).
+///
+/// # Safety
+/// The CPU must support AVX2, AVX-512F, VL, DQ and BW.
+#[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
+pub(super) unsafe fn forward_tile_f32_avx512(
+    seg: &[Splat2d<f32>],
+    rect: (usize, usize, usize, usize),
+    bpr: usize,
+) -> Vec<FwdBlock<f32>> {
+    forward_tile(seg, rect, bpr, |s, sig, vis, li1, o| {
+        // SAFETY: this closure runs inside an AVX-512 function.
+        unsafe { composite_avx2(s, sig, vis, li1, o) }
+    })
+}
+
 #[inline]
 #[target_feature(enable = "avx2")]
 unsafe fn load(v: &[f32; LANES]) -> __m256 {
