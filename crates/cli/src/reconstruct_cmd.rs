@@ -163,6 +163,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
     };
     let t0 = std::time::Instant::now();
     let mut rec = oracle::reconstruct(&gt, &cfg)?;
+    rec.started = t0;
     if a.spz {
         rec.spz = outputs::SpzOutput::On;
     }
@@ -289,6 +290,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         rec.spz = outputs::SpzOutput::On;
     }
     rec.timings.insert(0, ("load model".into(), load_s));
+    rec.started = t0;
     let n = rec.frames.len();
     let net_s = rec
         .timings

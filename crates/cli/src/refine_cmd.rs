@@ -78,6 +78,7 @@ pub fn run(a: &RefineArgs) -> Result<()> {
     } else {
         Overwrite::Refuse
     };
+    rec.started = t0;
     let summary = write_with_progress(&rec, &a.out, overwrite)?;
     println!(
         "{}: {} frames, {} static Gaussians, refined in {:.1} s",

@@ -49,9 +49,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// PNG bytes of `img`, with the `png` crate's fast deflate (fdeflate) and adaptive filtering:
+/// chosen for speed (`reconstruct` writes a dozen images a frame). It is what `image` 0.25
+/// uses by default; it is named here so that an upgrade cannot silently change it.
 fn encode(img: image::DynamicImage, path: &Path) -> Result<Vec<u8>> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+    let enc = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive);
+    img.write_with_encoder(enc)
         .map_err(|e| DataError::format(path, format!("PNG encoding failed: {e}")))?;
     Ok(out)
 }

@@ -119,6 +119,7 @@ pub fn load(dir: &Path) -> Result<Loaded> {
     };
     let tau = prov["config"]["tau"].as_f64().unwrap_or(0.5) as f32;
     let rec = Reconstruction {
+        started: std::time::Instant::now(),
         name: seq.meta.name.clone(),
         width: w,
         height: h,

@@ -502,6 +502,7 @@ pub fn reconstruct(
         1.0
     };
     Ok(Reconstruction {
+        started: std::time::Instant::now(),
         name,
         width: size.1,
         height: size.0,

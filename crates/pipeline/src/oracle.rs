@@ -545,6 +545,7 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
         }
     }
     Ok(Reconstruction {
+        started: std::time::Instant::now(),
         name: format!("{}-oracle", gt.meta.name),
         width: gt.meta.width,
         height: gt.meta.height,

@@ -171,6 +171,8 @@ pub struct Reconstruction {
     pub provenance: serde_json::Value,
     /// Seconds spent before writing, by phase.
     pub timings: Vec<(String, f64)>,
+    /// When the work began (the command sets its own start): `summary.json`'s `total`.
+    pub started: Instant,
     /// Where spilled frame maps live (removed with the reconstruction).
     pub spill: Option<std::sync::Arc<SpillDir>>,
     /// The test-time refinement's report, when it ran.
@@ -278,6 +280,9 @@ struct FrameWritten {
     media: serde_json::Value,
     /// The frame's contact-sheet row, for the first, middle and last frame.
     thumbs: Option<Vec<Vec<f32>>>,
+    /// Its `sequence.json` entry and pose, pushed in frame order once written.
+    meta: FrameMeta,
+    cam_from_world: Mat4,
 }
 
 /// Mean of `[N, 3]` values per channel.
@@ -295,7 +300,7 @@ fn mean3(v: &[f32]) -> [f32; 3] {
 /// Frame `i`: its renders (`images/`, `clean/`, `static/`), the recorded frame restored, depth,
 /// confidence, masks, probabilities and medium, and its pose.
 fn write_frame(
-    writer: &mut SequenceWriter,
+    writer: &SequenceWriter,
     rec: &Reconstruction,
     i: usize,
     k0: Intrinsics,
@@ -369,16 +374,40 @@ fn write_frame(
         ]);
         row
     });
-    writer.push_frame(
-        FrameMeta {
+    Ok(FrameWritten {
+        media,
+        thumbs,
+        meta: FrameMeta {
             name,
             stamp: f.stamp,
             b_inf: Some(f.b_inf),
             intrinsics: (f.intrinsics != k0).then_some(f.intrinsics),
         },
-        f.cam_from_world,
-    );
-    Ok(FrameWritten { media, thumbs })
+        cam_from_world: f.cam_from_world,
+    })
+}
+
+/// Runs `job(i)` for `i` in `0..n`, as many at once as there are rayon threads (each job's
+/// renders are parallel too; running frames side by side also overlaps one frame's PNG
+/// encoding, which is serial, with another's rendering), and returns the results in order.
+/// At most that many frames' buffers are alive at once. The first error stops it.
+fn in_parallel_chunks<T: Send>(
+    n: usize,
+    job: impl Fn(usize) -> Result<T> + Sync,
+    mut done: impl FnMut(usize, T) -> Result<()>,
+) -> Result<()> {
+    use rayon::prelude::*;
+    let width = rayon::current_num_threads().max(1);
+    let mut start = 0;
+    while start < n {
+        let end = (start + width).min(n);
+        let results: Vec<Result<T>> = (start..end).into_par_iter().map(&job).collect();
+        for (i, r) in (start..end).zip(results) {
+            done(i, r?)?;
+        }
+        start = end;
+    }
+    Ok(())
 }
 
 /// The novel views as a nested sequence `heldout/`: each rendered with the dynamic set and the
@@ -392,7 +421,8 @@ fn write_novel_views(
 ) -> Result<()> {
     let (w, h) = (rec.width, rec.height);
     let mut held = writer.nested(HELDOUT_DIR, meta)?;
-    for (i, v) in rec.novel_views.iter().enumerate() {
+    let write_view = |i: usize| -> Result<(FrameMeta, Mat4)> {
+        let v = &rec.novel_views[i];
         let name = frame_name(i);
         let near = nearest_frame(&rec.frames, v.stamp);
         let medium = rec.frames[near].maps.load(w, h)?.medium;
@@ -419,16 +449,22 @@ fn write_novel_views(
             cy: v.camera.cy as f64,
         };
         let m = v.camera.cam_from_world.map(|r| r.map(|x| x as f64));
-        held.push_frame(
-            FrameMeta {
-                name,
-                stamp: v.stamp,
-                b_inf: Some(medium.b_inf),
-                intrinsics: (k != k0).then_some(k),
-            },
-            m,
-        );
+        let meta = FrameMeta {
+            name,
+            stamp: v.stamp,
+            b_inf: Some(medium.b_inf),
+            intrinsics: (k != k0).then_some(k),
+        };
+        Ok((meta, m))
+    };
+    let mut metas = Vec::with_capacity(rec.novel_views.len());
+    in_parallel_chunks(rec.novel_views.len(), write_view, |i, fm| {
+        metas.push(fm);
         progress(i + 1);
+        Ok(())
+    })?;
+    for (meta, m) in metas {
+        held.push_frame(meta, m);
     }
     held.finish()?;
     Ok(())
@@ -652,11 +688,20 @@ pub fn write(
     let total = rec.frames.len() + rec.novel_views.len();
     let mut thumbs = Vec::new();
     let mut media = Vec::new();
-    for i in 0..rec.frames.len() {
-        let fw = write_frame(&mut writer, rec, i, k0)?;
-        media.push(fw.media);
-        thumbs.extend(fw.thumbs);
-        progress(i + 1, total);
+    let mut metas = Vec::with_capacity(rec.frames.len());
+    in_parallel_chunks(
+        rec.frames.len(),
+        |i| write_frame(&writer, rec, i, k0),
+        |i, fw| {
+            metas.push((fw.meta, fw.cam_from_world));
+            media.push(fw.media);
+            thumbs.extend(fw.thumbs);
+            progress(i + 1, total);
+            Ok(())
+        },
+    )?;
+    for (meta, pose) in metas {
+        writer.push_frame(meta, pose);
     }
     if !rec.novel_views.is_empty() {
         let done = rec.frames.len();
@@ -679,6 +724,7 @@ pub fn write(
     let (ns, nd) = rec.scene.counts();
     let mut timings = rec.timings.clone();
     timings.push(("write".into(), t0.elapsed().as_secs_f64()));
+    timings.push(("total".into(), rec.started.elapsed().as_secs_f64()));
     let summary = Summary {
         name: rec.name.clone(),
         frames: rec.frames.len(),
