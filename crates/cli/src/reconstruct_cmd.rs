@@ -10,7 +10,7 @@ use nemosplat_pipeline::oracle::{self, OracleConfig};
 use nemosplat_pipeline::outputs;
 use nemosplat_pipeline::refine::MaskRefine;
 use nemosplat_pipeline::refinement::{
-    self, CameraRefine, Holdout, MediumRefine, RefineConfig, SplitUpdate,
+    self, CameraRefine, Holdout, MediumRefine, PoseTracking, RefineConfig, SplitUpdate,
 };
 use std::path::PathBuf;
 
@@ -353,6 +353,10 @@ pub struct RefineFlags {
     /// The multi-view split update [default: off; it lowers the mask IoU as built].
     #[arg(long, value_enum)]
     pub refine_split: Option<ToggleArg>,
+    /// Photometric frame-to-frame pose tracking before the refinement, with the static set
+    /// rebuilt in the tracked poses [default: on; off with --refine-camera off].
+    #[arg(long, value_enum)]
+    pub refine_track: Option<ToggleArg>,
 }
 
 /// An ablation switch.
@@ -393,6 +397,13 @@ pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
             MediumRefine::Physical
         } else {
             MediumRefine::Off
+        };
+    }
+    if let Some(t) = a.refine_track {
+        c.track = if on(t) {
+            PoseTracking::Photometric
+        } else {
+            PoseTracking::Off
         };
     }
     if let Some(t) = a.refine_split {

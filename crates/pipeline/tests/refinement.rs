@@ -450,13 +450,17 @@ fn evidence_fusion_and_area_resize() {
 use nemosplat_data::{synthesise, Layer, Overwrite, Preset, Sequence, SynthConfig};
 use nemosplat_pipeline::oracle::{reconstruct as oracle_reconstruct, OracleConfig};
 use nemosplat_pipeline::outputs::Reconstruction;
-use nemosplat_pipeline::refinement::refine;
+use nemosplat_pipeline::refinement::{refine, PoseTracking};
 
 fn tiny(dir: &std::path::Path) -> (Sequence, Vec<Vec<f32>>) {
+    tiny_at(dir, 96, 72)
+}
+
+fn tiny_at(dir: &std::path::Path, width: usize, height: usize) -> (Sequence, Vec<Vec<f32>>) {
     let cfg = SynthConfig {
         frames: 6,
-        width: 96,
-        height: 72,
+        width,
+        height,
         seed: 5,
         heldout_every: 0,
         ..SynthConfig::new(Preset::Boulder)
@@ -554,6 +558,9 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
     let cfg = RefineConfig {
         steps: 360,
         split: nemosplat_pipeline::refinement::SplitUpdate::Off,
+        // From the truth perturbed: the optimisation itself is under test, not the tracking
+        // (which would rebuild the static set; tested below).
+        track: PoseTracking::Off,
         ..RefineConfig::default()
     };
     let report = refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
@@ -649,5 +656,53 @@ fn held_out_pixels_change_only_their_own_pose_and_same_seed_same_bytes() {
     assert_ne!(
         a.frames[3].cam_from_world, b.frames[3].cam_from_world,
         "the held-out frame's own pose is fitted to its pixels"
+    );
+}
+
+/// The network's failure mode: every camera where the first one is. Photometric tracking (one
+/// optimisation step after it, so the tracking is what is measured) must bring the cameras most
+/// of the way back: tolerances in the closing note.
+#[test]
+fn tracking_recovers_cameras_that_did_not_move() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Tracked at half the working size: 160x120 here.
+    let (gt, recorded) = tiny_at(&tmp.path().join("gt"), 320, 240);
+    let truth = oracle(&gt);
+    let mut rec = truth.clone();
+    let first = rec.frames[0].cam_from_world;
+    for i in 1..rec.frames.len() {
+        rec.frames[i].cam_from_world = first;
+        rec.scene.frames[i].camera.cam_from_world = first.map(|r| r.map(|v| v as f32));
+    }
+    let err = |r: &Reconstruction| -> (f64, f64) {
+        let e: Vec<(f64, f64)> = (1..r.frames.len())
+            .map(|i| pose_error(&r.frames[i].cam_from_world, &truth.frames[i].cam_from_world))
+            .collect();
+        let n = e.len() as f64;
+        (
+            e.iter().map(|x| x.0).sum::<f64>() / n,
+            e.iter().map(|x| x.1).sum::<f64>() / n,
+        )
+    };
+    let before = err(&rec);
+    let cfg = RefineConfig {
+        steps: 1,
+        track: PoseTracking::Photometric,
+        ..RefineConfig::default()
+    };
+    refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
+    let after = err(&rec);
+    eprintln!("mean rotation / centre error {before:?} -> {after:?}");
+    assert!(
+        after.1 < 0.5 * before.1,
+        "centre error {:.4} -> {:.4}",
+        before.1,
+        after.1
+    );
+    assert!(
+        after.0 <= before.0 + 0.01,
+        "rotation error {:.4} -> {:.4} rad",
+        before.0,
+        after.0
     );
 }

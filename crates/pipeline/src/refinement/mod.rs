@@ -10,6 +10,9 @@
 //! learning rates, SH raised from degree 0 to 3 over the first half, adaptive density control
 //! (clone, split, prune; a cap on the count), coarse-to-fine resolution.
 //!
+//! Before it, unless switched off, the cameras are tracked frame to frame and the static set is
+//! rebuilt in the tracked poses ([`track`]): the shipped network's cameras barely move.
+//!
 //! Held-out frames ([`Holdout`]) are never fitted: only their own pose is, against their
 //! pixels, with the scene frozen ([`fit_pose`]). What it does not do (yet): a temporal prior
 //! between neighbouring frames' dynamic sets, LPIPS in the loss, L_J (with the formation model
@@ -19,6 +22,7 @@ pub mod adam;
 pub mod budget;
 pub mod medium_field;
 pub mod objective;
+pub mod track;
 
 use crate::outputs::Reconstruction;
 use crate::{PipelineError, Result};
@@ -30,6 +34,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
+pub use track::PoseTracking;
 
 /// Which cameras are refined.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -141,6 +146,11 @@ pub struct RefineConfig {
     pub split: SplitUpdate,
     /// Pose steps for each held-out frame.
     pub holdout_pose_steps: usize,
+    /// Photometric pose tracking before the optimisation ([`track`]); skipped when the cameras
+    /// are not refined.
+    pub track: PoseTracking,
+    /// Pose steps for each tracked frame.
+    pub track_steps: usize,
 }
 
 impl Default for RefineConfig {
@@ -171,6 +181,8 @@ impl Default for RefineConfig {
             medium: MediumRefine::Physical,
             split: SplitUpdate::Off,
             holdout_pose_steps: 60,
+            track: PoseTracking::Photometric,
+            track_steps: 30,
         }
     }
 }
@@ -1398,6 +1410,13 @@ pub fn refine(
     let mut pp = prepare(rec, recorded, cfg)?;
     rec.feed_forward_thumbs = feed_forward_thumbs(rec)?;
     let t_prep = t0.elapsed().as_secs_f64();
+    let tt = Instant::now();
+    if cfg.track == PoseTracking::Photometric && cfg.camera == CameraRefine::PosesAndFocal {
+        track::track(&mut pp, &fitted, cfg.track_steps, cfg)?;
+    }
+    let t_track = tt.elapsed().as_secs_f64();
+    // The tracking's renders are its own phase, not the optimisation's steps.
+    STEP_TIMES.with(|t| *t.borrow_mut() = [0.0; 4]);
     let mut report = optimise(&mut pp, &fitted, cfg, &mut progress)?;
     let t1 = Instant::now();
     if let Some(hd) = holdout {
@@ -1406,6 +1425,9 @@ pub fn refine(
     let t_hold = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     write_back(rec, &pp, recorded, &fitted, cfg, true)?;
+    report
+        .timings_s
+        .insert(0, ("refinement: pose tracking".into(), t_track));
     report
         .timings_s
         .insert(0, ("refinement: preparation".into(), t_prep));

@@ -1,0 +1,443 @@
+//! Photometric pose tracking before the refinement, for when the network's cameras barely move
+//! (the shipped `small` model's pose head gives trajectories about 1 % of the true length, so
+//! a scene fitted from them is one average image). As in COLMAP-free 3DGS (Fu et al., CVPR
+//! 2024), frames are taken in order: frame `a`'s recording, lifted to one small Gaussian per
+//! pixel by the network's depth (whose relative accuracy is much better than its poses'), is
+//! rendered into frame `b` and `b`'s pose alone is fitted to `b`'s recording ([`super::fit_pose`],
+//! L1 + D-SSIM, coarse to fine), starting from `a`'s pose moved by the last step's motion
+//! (constant velocity). The hazy recording is compared with the hazy recording (no medium):
+//! between neighbouring frames the water changes little. Then the static set is rebuilt from
+//! every fitted frame's depth and restored colour in the tracked poses, and each frame's
+//! dynamic set is carried rigidly with its camera.
+
+use super::{
+    evaluate, fit_pose, level_size, mul4, MediumRefine, Prepared, RefineConfig, SceneParams,
+};
+use crate::Result;
+use nemosplat_data::poses::invert_rigid;
+use nemosplat_splat::quat::{rotmat_from_unit_wxyz, wxyz_from_rotmat};
+use nemosplat_splat::sh::SH_C0;
+use nemosplat_splat::Gaussians;
+
+/// Whether the cameras are tracked photometrically before the refinement.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseTracking {
+    /// Frame to frame, then the static set is rebuilt in the tracked poses (module doc).
+    #[default]
+    Photometric,
+    /// The network's poses and static set are the start.
+    Off,
+}
+
+/// Transmission below which a colour is not restored further (as `restored/`).
+const T_MIN: f32 = 0.05;
+
+/// One isotropic Gaussian per `stride`-th pixel of a `w x h` frame with depth `depth: [h, w]`
+/// (pixels with depth `<= 0`, open water, are skipped) and colour `rgb: [h, w, 3]`, placed by
+/// the camera `cam_from_world` with focal lengths and principal point `k` at that size. Each
+/// covers its `stride x stride` footprint; SH degree 0.
+#[allow(clippy::too_many_arguments)]
+pub fn lift_frame(
+    rgb: &[f32],
+    depth: &[f32],
+    (w, h): (usize, usize),
+    k: [f64; 4],
+    cam_from_world: &[[f64; 4]; 4],
+    stride: usize,
+    opacity_logit: f32,
+) -> Gaussians<f32> {
+    let world_from_cam = invert_rigid(cam_from_world);
+    let [fx, fy, cx, cy] = k;
+    let mut g = Gaussians::empty(0);
+    let stride = stride.max(1);
+    for v in (stride / 2..h).step_by(stride) {
+        for u in (stride / 2..w).step_by(stride) {
+            let p = v * w + u;
+            let z = f64::from(depth[p]);
+            if !(z > 0.0 && z.is_finite()) {
+                continue;
+            }
+            let pc = [
+                (u as f64 + 0.5 - cx) / fx * z,
+                (v as f64 + 0.5 - cy) / fy * z,
+                z,
+            ];
+            for r in 0..3 {
+                let m = &world_from_cam[r];
+                g.means
+                    .push((m[0] * pc[0] + m[1] * pc[1] + m[2] * pc[2] + m[3]) as f32);
+            }
+            g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
+            // A standard deviation of half the footprint: neighbours overlap at 1 sigma.
+            let s = (0.5 * stride as f64 * z / fx.min(fy)).max(1e-9).ln() as f32;
+            g.log_scales.extend([s; 3]);
+            g.opacity_logits.push(opacity_logit);
+            for c in 0..3 {
+                g.sh.push(((rgb[3 * p + c] - 0.5) as f64 / SH_C0) as f32);
+            }
+        }
+    }
+    g
+}
+
+/// `rgb` with the water removed by the formation model inverted per pixel,
+/// `J = (I - B_inf (1 - exp(-beta_B z))) / max(exp(-beta_D z), T_MIN)` clamped to `[0, 1]`.
+fn restore(
+    rgb: &[f32],
+    depth: &[f32],
+    beta_d: &[f32],
+    beta_b: &[f32],
+    b_inf: [f32; 3],
+) -> Vec<f32> {
+    let mut out = rgb.to_vec();
+    for (p, &z) in depth.iter().enumerate() {
+        if z <= 0.0 {
+            continue;
+        }
+        for c in 0..3 {
+            let i = 3 * p + c;
+            let back = b_inf[c] * (1.0 - (-beta_b[i] * z).exp());
+            let t = (-beta_d[i] * z).exp().max(T_MIN);
+            out[i] = ((rgb[i] - back) / t).clamp(0.0, 1.0);
+        }
+    }
+    out
+}
+
+/// Focal lengths and principal point of frame `i` at `w` pixels wide.
+fn intrinsics_at(p: &SceneParams, i: usize, w: usize) -> [f64; 4] {
+    let s = w as f64 / p.input_size.0 as f64;
+    let (cx, cy) = p.centres[i];
+    [p.fx * s, p.fy * s, cx * s, cy * s]
+}
+
+/// Tracks the fitted frames' poses in order (module doc), `steps` pose steps a frame, then
+/// rebuilds the static set (about `cfg.init_gaussians` Gaussians) and carries the dynamic sets.
+/// The first fitted frame keeps its pose (the gauge).
+pub(super) fn track(
+    pp: &mut Prepared,
+    fitted: &[usize],
+    steps: usize,
+    cfg: &RefineConfig,
+) -> Result<()> {
+    if fitted.len() < 2 {
+        return Ok(());
+    }
+    // Tracked at half the working size, coarse steps at a quarter: four times cheaper than at
+    // the working size, and a frame-to-frame motion is a few pixels there.
+    let half = level_size(pp.work, 1);
+    let quarter = level_size(half, 1);
+    // Per frame: (recording, depth), each at half and a quarter of the working size.
+    type Levels = ([Vec<f32>; 2], [Vec<f32>; 2]);
+    let levels: Vec<Levels> = pp
+        .frames
+        .iter()
+        .map(|f| {
+            let q = |v: &[f32], c: usize| {
+                super::resize_area(v, half.0, half.1, c, quarter.0, quarter.1)
+            };
+            (
+                [f.target[1].clone(), q(&f.target[1], 3)],
+                [f.prior[1].clone(), q(&f.prior[1], 1)],
+            )
+        })
+        .collect();
+    let mut cfg_t = cfg.clone();
+    cfg_t.medium = MediumRefine::Off;
+    cfg_t.depth_prior = 0.0;
+    let old_poses = pp.params.poses.clone();
+    let mut velocity: Option<[[f64; 4]; 4]> = None;
+    let mut steps_len: Vec<f64> = Vec::new();
+    for pair in fitted.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let fa = &pp.frames[a];
+        // Frame a at half the working size, every pixel: what b is fitted against.
+        let k = intrinsics_at(&pp.params, a, half.0);
+        let local = lift_frame(
+            &fa.target[1],
+            &fa.prior[1],
+            half,
+            k,
+            &pp.params.poses[a],
+            1,
+            4.0,
+        );
+        let mut probe = SceneParams {
+            static_g: local,
+            dynamic: vec![Gaussians::empty(0)],
+            poses: vec![pp.params.poses[a]],
+            fx: pp.params.fx,
+            fy: pp.params.fy,
+            centres: vec![pp.params.centres[b]],
+            medium: pp.params.medium.clone(),
+            input_size: pp.params.input_size,
+        };
+        let (tb, pb) = &levels[b];
+        let loss_at = |probe: &SceneParams, level: usize| -> Result<f64> {
+            let size = level_size(half, level);
+            let e = evaluate(probe, 0, 0, 0, size, &tb[level], &pb[level], &cfg_t)?;
+            Ok(e.fl.loss)
+        };
+        // The start: a's pose moved by the last step's motion, or a's pose (whichever renders
+        // b better at half size): one bad step must not be extrapolated.
+        let mut start = (loss_at(&probe, 1)?, pp.params.poses[a]);
+        if let Some(v) = velocity {
+            probe.poses[0] = mul4(&v, &pp.params.poses[a]);
+            let l = loss_at(&probe, 1)?;
+            if l < start.0 {
+                start = (l, probe.poses[0]);
+            }
+        }
+        probe.poses[0] = start.1;
+        let before = loss_at(&probe, 0)?;
+        fit_pose(&mut probe, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)?;
+        let after = loss_at(&probe, 0)?;
+        let finite = probe.poses[0].iter().flatten().all(|x| x.is_finite());
+        pp.params.poses[b] = if finite && after <= before {
+            probe.poses[0]
+        } else {
+            start.1
+        };
+        // b_from_a: the motion of this step, assumed again for the next unless it is far
+        // longer than the steps so far (then no motion is assumed).
+        let motion = mul4(&pp.params.poses[b], &invert_rigid(&pp.params.poses[a]));
+        let len = (motion[0][3].powi(2) + motion[1][3].powi(2) + motion[2][3].powi(2)).sqrt();
+        let typical = super::median(steps_len.clone());
+        velocity = if steps_len.len() >= 3 && len > 3.0 * typical {
+            None
+        } else {
+            steps_len.push(len);
+            Some(motion)
+        };
+        tracing::debug!(a, b, before, after, len, "tracked");
+    }
+    // Held-out frames: between their tracked neighbours (fit_holdout_poses refines them).
+    for i in 0..pp.params.poses.len() {
+        if fitted.contains(&i) {
+            continue;
+        }
+        let prev = fitted.iter().rev().find(|&&f| f < i).copied();
+        let next = fitted.iter().find(|&&f| f > i).copied();
+        pp.network_poses[i] = match (prev, next) {
+            (Some(a), Some(b)) => crate::outputs::interpolate_pose(
+                &pp.params.poses[a],
+                &pp.params.poses[b],
+                (i - a) as f64 / (b - a) as f64,
+            ),
+            (Some(a), None) | (None, Some(a)) => pp.params.poses[a],
+            (None, None) => pp.network_poses[i],
+        };
+    }
+    rebuild_static(pp, fitted, cfg);
+    carry_dynamic(&mut pp.params, &old_poses);
+    Ok(())
+}
+
+/// The static set from every fitted frame's depth and restored colour in its tracked pose, at
+/// a pixel stride that gives about `cfg.init_gaussians` Gaussians in all.
+fn rebuild_static(pp: &mut Prepared, fitted: &[usize], cfg: &RefineConfig) {
+    let (w, h) = pp.work;
+    let per_frame = (cfg.init_gaussians as f64 / fitted.len() as f64).max(1.0);
+    let stride = ((w * h) as f64 / per_frame).sqrt().round().max(1.0) as usize;
+    let mut g = Gaussians::empty(0);
+    for &i in fitted {
+        let f = &pp.frames[i];
+        let (bd, bb) = pp.params.medium.maps(i, w, h);
+        let j = restore(
+            &f.target[0],
+            &f.prior[0],
+            &bd,
+            &bb,
+            pp.params.medium.b_inf(i),
+        );
+        let k = intrinsics_at(&pp.params, i, w);
+        // sigmoid(0) = 0.5: the optimisation decides what stays opaque.
+        let lifted = lift_frame(&j, &f.prior[0], (w, h), k, &pp.params.poses[i], stride, 0.0);
+        g.means.extend(lifted.means);
+        g.quats_wxyz.extend(lifted.quats_wxyz);
+        g.log_scales.extend(lifted.log_scales);
+        g.opacity_logits.extend(lifted.opacity_logits);
+        g.sh.extend(lifted.sh);
+    }
+    let views: Vec<View<'_>> = fitted
+        .iter()
+        .map(|&i| View {
+            cam_from_world: &pp.params.poses[i],
+            k: intrinsics_at(&pp.params, i, w),
+            depth: &pp.frames[i].prior[0],
+        })
+        .collect();
+    let g = drop_free_space(&g, &views, (w, h));
+    pp.params.static_g = super::with_sh_degree(&g, cfg.sh_degree);
+}
+
+/// A point nearer than this fraction of a frame's depth there is in that frame's free space.
+const FREE_SPACE_MARGIN: f64 = 0.85;
+
+/// A frame as the free-space test sees it: camera, intrinsics `[fx, fy, cx, cy]` and depth
+/// `[h, w]` (`<= 0`: no surface) at the size tested.
+struct View<'a> {
+    cam_from_world: &'a [[f64; 4]; 4],
+    k: [f64; 4],
+    depth: &'a [f32],
+}
+
+/// The Gaussians of `g` that no fitted frame sees through: a point that projects into frame `i`
+/// in front of `FREE_SPACE_MARGIN` times the depth frame `i` recorded there lies in space that
+/// frame saw to be empty (depth-map fusion's visibility test). Without it, surfaces lifted from
+/// one frame float in front of the cameras that moved past them (measured on boulder_201: the
+/// later frames rendered as a flat blur).
+fn drop_free_space(
+    g: &Gaussians<f32>,
+    views: &[View<'_>],
+    (w, h): (usize, usize),
+) -> Gaussians<f32> {
+    let keep: Vec<bool> = (0..g.len())
+        .map(|j| {
+            let x = [0, 1, 2].map(|c| f64::from(g.means[3 * j + c]));
+            views.iter().all(|view| {
+                let [fx, fy, cx, cy] = view.k;
+                let v = view.cam_from_world;
+                let pc: [f64; 3] = std::array::from_fn(|r| {
+                    v[r][0] * x[0] + v[r][1] * x[1] + v[r][2] * x[2] + v[r][3]
+                });
+                if pc[2] <= 1e-6 {
+                    return true;
+                }
+                let u = fx * pc[0] / pc[2] + cx;
+                let vv = fy * pc[1] / pc[2] + cy;
+                if !(u >= 0.0 && vv >= 0.0 && u < w as f64 && vv < h as f64) {
+                    return true;
+                }
+                let d = f64::from(view.depth[vv as usize * w + u as usize]);
+                !(d > 0.0 && pc[2] < FREE_SPACE_MARGIN * d)
+            })
+        })
+        .collect();
+    let mut out = Gaussians::empty(g.sh_degree);
+    let k = 3 * g.num_coeffs();
+    for (j, _) in keep.iter().enumerate().filter(|(_, &k)| k) {
+        out.means.extend_from_slice(&g.means[3 * j..3 * j + 3]);
+        out.quats_wxyz
+            .extend_from_slice(&g.quats_wxyz[4 * j..4 * j + 4]);
+        out.log_scales
+            .extend_from_slice(&g.log_scales[3 * j..3 * j + 3]);
+        out.opacity_logits.push(g.opacity_logits[j]);
+        out.sh.extend_from_slice(&g.sh[k * j..k * j + k]);
+    }
+    tracing::info!(
+        kept = out.len(),
+        of = g.len(),
+        "static set rebuilt in the tracked poses"
+    );
+    out
+}
+
+/// Each frame's dynamic set moved with its camera: `new_world_from_old_world =
+/// V_new^-1 V_old`, so that the set keeps its place in that frame's view.
+fn carry_dynamic(p: &mut SceneParams, old_poses: &[[[f64; 4]; 4]]) {
+    for (i, d) in p.dynamic.iter_mut().enumerate() {
+        let m = mul4(&invert_rigid(&p.poses[i]), &old_poses[i]);
+        let r = [
+            [m[0][0], m[0][1], m[0][2]],
+            [m[1][0], m[1][1], m[1][2]],
+            [m[2][0], m[2][1], m[2][2]],
+        ];
+        for j in 0..d.len() {
+            let x: [f64; 3] = std::array::from_fn(|c| f64::from(d.means[3 * j + c]));
+            for row in 0..3 {
+                let v = m[row][0] * x[0] + m[row][1] * x[1] + m[row][2] * x[2] + m[row][3];
+                d.means[3 * j + row] = v as f32;
+            }
+            let q: [f64; 4] = std::array::from_fn(|c| f64::from(d.quats_wxyz[4 * j + c]));
+            let (q, _) = nemosplat_splat::quat::normalize(q);
+            let rg = rotmat_from_unit_wxyz(q);
+            let rn: [[f64; 3]; 3] = std::array::from_fn(|a| {
+                std::array::from_fn(|b| (0..3).map(|c| r[a][c] * rg[c][b]).sum())
+            });
+            let qn = wxyz_from_rotmat(&rn);
+            for c in 0..4 {
+                d.quats_wxyz[4 * j + c] = qn[c] as f32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use nemosplat_splat::{render, Camera, RenderSettings};
+
+    const ID: [[f64; 4]; 4] = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+
+    /// A frame lifted by its own depth renders back to itself from its own camera.
+    #[test]
+    fn a_lifted_frame_renders_back_to_itself() {
+        let (w, h) = (48, 36);
+        let k = [40.0, 40.0, 24.0, 18.0];
+        let rgb: Vec<f32> = (0..w * h)
+            .flat_map(|p| {
+                let (u, v) = ((p % w) as f32 / w as f32, (p / w) as f32 / h as f32);
+                [0.2 + 0.6 * u, 0.3 + 0.4 * v, 0.5 + 0.3 * (u - v)]
+            })
+            .collect();
+        let depth: Vec<f32> = (0..w * h).map(|p| 2.0 + (p % w) as f32 * 0.02).collect();
+        let pose = [
+            [1.0, 0.0, 0.0, 0.1],
+            [0.0, 1.0, 0.0, -0.2],
+            [0.0, 0.0, 1.0, 0.3],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let g = lift_frame(&rgb, &depth, (w, h), k, &pose, 1, 6.0);
+        assert_eq!(g.len(), w * h, "one Gaussian a pixel");
+        let cam = Camera::from_parts(w, h, k, pose);
+        let r = render(&g, &cam, &RenderSettings::default()).unwrap();
+        // Away from the border (where fewer neighbours overlap) the colours come back.
+        let mut worst = 0.0f32;
+        for v in 3..h - 3 {
+            for u in 3..w - 3 {
+                for c in 0..3 {
+                    let p = 3 * (v * w + u) + c;
+                    worst = worst.max((r.rgb[p] - rgb[p]).abs());
+                }
+            }
+        }
+        assert!(worst < 0.03, "worst colour error {worst}");
+    }
+
+    /// A point in front of a surface another frame saw is dropped; one on it or behind it, or
+    /// outside that frame's view, is kept.
+    #[test]
+    fn points_in_a_frames_free_space_are_dropped() {
+        let (w, h) = (20, 10);
+        let k = [10.0, 10.0, 10.0, 5.0];
+        let depth = vec![4.0f32; w * h];
+        let views = [View {
+            cam_from_world: &ID,
+            k,
+            depth: &depth,
+        }];
+        let mut g = Gaussians::empty(0);
+        for (x, z) in [(0.0, 2.0), (0.0, 4.0), (0.0, 6.0), (100.0, 2.0)] {
+            g.means.extend([x, 0.0, z]);
+            g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
+            g.log_scales.extend([-3.0; 3]);
+            g.opacity_logits.push(0.0);
+            g.sh.extend([0.0; 3]);
+        }
+        let kept = drop_free_space(&g, &views, (w, h));
+        let zs: Vec<f32> = kept.means.chunks(3).map(|m| m[2]).collect();
+        assert_eq!(
+            zs,
+            vec![4.0, 6.0, 2.0],
+            "the point at z = 2 in view goes, the rest stay"
+        );
+    }
+}
