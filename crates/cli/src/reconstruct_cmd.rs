@@ -354,7 +354,8 @@ pub struct RefineFlags {
     #[arg(long, value_enum)]
     pub refine_split: Option<ToggleArg>,
     /// Photometric frame-to-frame pose tracking before the refinement, with the static set
-    /// rebuilt in the tracked poses [default: on; off with --refine-camera off].
+    /// rebuilt in the tracked poses [default: off: it helps slow paths and breaks fast orbits,
+    /// see docs/BENCHMARKS.md; never with --refine-camera off].
     #[arg(long, value_enum)]
     pub refine_track: Option<ToggleArg>,
 }

@@ -10,7 +10,7 @@
 //! learning rates, SH raised from degree 0 to 3 over the first half, adaptive density control
 //! (clone, split, prune; a cap on the count), coarse-to-fine resolution.
 //!
-//! Before it, unless switched off, the cameras are tracked frame to frame and the static set is
+//! Before it, when asked (`track`), the cameras are tracked frame to frame and the static set is
 //! rebuilt in the tracked poses ([`track`]): the shipped network's cameras barely move.
 //!
 //! Held-out frames ([`Holdout`]) are never fitted: only their own pose is, against their
@@ -181,7 +181,7 @@ impl Default for RefineConfig {
             medium: MediumRefine::Physical,
             split: SplitUpdate::Off,
             holdout_pose_steps: 60,
-            track: PoseTracking::Photometric,
+            track: PoseTracking::Off,
             track_steps: 30,
         }
     }

@@ -20,13 +20,18 @@ use nemosplat_splat::sh::SH_C0;
 use nemosplat_splat::Gaussians;
 
 /// Whether the cameras are tracked photometrically before the refinement.
+///
+/// Off by default: measured on the 6 held-out sequences (`docs/BENCHMARKS.md`), on the Boulder
+/// and Deepsea paths it lowers the ATE 3.5-5x and lifts the novel views (boulder_202 +4.9 dB),
+/// but on the Coral orbit (7.4 degrees a frame) the tracked trajectory stays wrong and the
+/// rebuilt scene's depth and restoration break (AbsRel 0.26 -> 4.5, restored J -4 dB).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PoseTracking {
     /// Frame to frame, then the static set is rebuilt in the tracked poses (module doc).
-    #[default]
     Photometric,
     /// The network's poses and static set are the start.
+    #[default]
     Off,
 }
 
@@ -182,6 +187,7 @@ pub(super) fn track(
         // The start: a's pose moved by the last step's motion, or a's pose (whichever renders
         // b better at half size): one bad step must not be extrapolated.
         let mut start = (loss_at(&probe, 1)?, pp.params.poses[a]);
+        let start_identity = loss_at(&probe, 0)?;
         if let Some(v) = velocity {
             probe.poses[0] = mul4(&v, &pp.params.poses[a]);
             let l = loss_at(&probe, 1)?;
@@ -210,7 +216,15 @@ pub(super) fn track(
             steps_len.push(len);
             Some(motion)
         };
-        tracing::debug!(a, b, before, after, len, "tracked");
+        tracing::debug!(
+            a,
+            b,
+            identity = start_identity,
+            before,
+            after,
+            len,
+            "tracked"
+        );
     }
     // Held-out frames: between their tracked neighbours (fit_holdout_poses refines them).
     for i in 0..pp.params.poses.len() {
