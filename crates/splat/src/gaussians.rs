@@ -112,6 +112,22 @@ impl<T: Real> Gaussians<T> {
         }
     }
 
+    /// The Gaussians at `idx`, in that order (each index below [`Self::len`]).
+    pub fn select(&self, idx: impl IntoIterator<Item = usize>) -> Gaussians<T> {
+        let k3 = 3 * self.num_coeffs();
+        let mut o = Gaussians::empty(self.sh_degree);
+        for a in idx {
+            o.means.extend_from_slice(&self.means[3 * a..3 * a + 3]);
+            o.quats_wxyz
+                .extend_from_slice(&self.quats_wxyz[4 * a..4 * a + 4]);
+            o.log_scales
+                .extend_from_slice(&self.log_scales[3 * a..3 * a + 3]);
+            o.opacity_logits.push(self.opacity_logits[a]);
+            o.sh.extend_from_slice(&self.sh[k3 * a..k3 * a + k3]);
+        }
+        o
+    }
+
     /// Appends the Gaussians of `other` (same SH degree required).
     pub fn extend(&mut self, other: &Gaussians<T>) -> Result<()> {
         if other.sh_degree != self.sh_degree {

@@ -928,20 +928,7 @@ fn split_update(pp: &mut Prepared, fitted: &[usize]) -> usize {
             continue;
         }
         moved += to_static.len();
-        let take = |g: &Gaussians<f32>, idx: &[usize]| -> Gaussians<f32> {
-            let k3 = 3 * g.num_coeffs();
-            let mut o = Gaussians::empty(g.sh_degree);
-            for &a in idx {
-                o.means.extend_from_slice(&g.means[3 * a..3 * a + 3]);
-                o.quats_wxyz
-                    .extend_from_slice(&g.quats_wxyz[4 * a..4 * a + 4]);
-                o.log_scales
-                    .extend_from_slice(&g.log_scales[3 * a..3 * a + 3]);
-                o.opacity_logits.push(g.opacity_logits[a]);
-                o.sh.extend_from_slice(&g.sh[k3 * a..k3 * a + k3]);
-            }
-            o
-        };
+        let take = |g: &Gaussians<f32>, idx: &[usize]| g.select(idx.iter().copied());
         let moving = take(g, &to_static);
         let kept = take(g, &stay);
         p.static_g = concat(&p.static_g, &moving);

@@ -329,17 +329,7 @@ fn drop_free_space(
             })
         })
         .collect();
-    let mut out = Gaussians::empty(g.sh_degree);
-    let k = 3 * g.num_coeffs();
-    for (j, _) in keep.iter().enumerate().filter(|(_, &k)| k) {
-        out.means.extend_from_slice(&g.means[3 * j..3 * j + 3]);
-        out.quats_wxyz
-            .extend_from_slice(&g.quats_wxyz[4 * j..4 * j + 4]);
-        out.log_scales
-            .extend_from_slice(&g.log_scales[3 * j..3 * j + 3]);
-        out.opacity_logits.push(g.opacity_logits[j]);
-        out.sh.extend_from_slice(&g.sh[k * j..k * j + k]);
-    }
+    let out = g.select(keep.iter().enumerate().filter(|(_, &k)| k).map(|(j, _)| j));
     tracing::info!(
         kept = out.len(),
         of = g.len(),
