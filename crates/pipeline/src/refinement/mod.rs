@@ -20,6 +20,7 @@
 
 pub mod adam;
 pub mod budget;
+pub mod direct;
 pub mod medium_field;
 pub mod objective;
 pub mod track;

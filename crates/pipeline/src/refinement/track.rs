@@ -1,15 +1,18 @@
 //! Photometric pose tracking before the refinement, for when the network's cameras barely move
 //! (the shipped `small` model's pose head gives trajectories about 1 % of the true length, so
 //! a scene fitted from them is one average image). As in COLMAP-free 3DGS (Fu et al., CVPR
-//! 2024), frames are taken in order: frame `a`'s recording, lifted to one small Gaussian per
-//! pixel by the network's depth (whose relative accuracy is much better than its poses'), is
-//! rendered into frame `b` and `b`'s pose alone is fitted to `b`'s recording ([`super::fit_pose`],
-//! L1 + D-SSIM, coarse to fine), starting from `a`'s pose moved by the last step's motion
-//! (constant velocity). The hazy recording is compared with the hazy recording (no medium):
-//! between neighbouring frames the water changes little. Then the static set is rebuilt from
-//! every fitted frame's depth and restored colour in the tracked poses, and each frame's
-//! dynamic set is carried rigidly with its camera.
+//! 2024), frames are taken in order: frame `b`'s pose is found relative to the frame `a` before
+//! it, first by direct image alignment of `a`'s recording, placed in 3-D by the network's depth
+//! (whose relative accuracy is much better than its poses'), onto `b`'s ([`super::direct`]:
+//! Gauss-Newton over a pyramid, from no motion or the last step's motion, constant velocity),
+//! then polished through the rasterizer: `a` lifted to one small Gaussian per pixel, rendered
+//! into `b`, `b`'s pose alone fitted to `b`'s recording ([`super::fit_pose`], L1 + D-SSIM). The
+//! hazy recording is compared with the hazy recording (no medium): between neighbouring frames
+//! the water changes little. Then the static set is rebuilt from every fitted frame's depth and
+//! restored colour in the tracked poses, and each frame's dynamic set is carried rigidly with
+//! its camera.
 
+use super::direct::{self, DepthWarp, Pyramid};
 use super::{
     evaluate, fit_pose, level_size, mul4, MediumRefine, Prepared, RefineConfig, SceneParams,
 };
@@ -34,6 +37,21 @@ pub enum PoseTracking {
     #[default]
     Off,
 }
+
+/// Pyramid levels of the direct alignment (half the working size, then halved: 160, 80, 40
+/// pixels wide at the default working size) and its iterations a level.
+const DIRECT_LEVELS: usize = 3;
+const DIRECT_ITERS: usize = 20;
+/// Pixels whose dynamic probability is above this are left out of the alignment; at 0.3 a
+/// little of the border around a moving animal goes too.
+const DYNAMIC_PROB: f32 = 0.3;
+
+const IDENTITY: [[f64; 4]; 4] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
 
 /// Transmission below which a colour is not restored further (as `restored/`).
 const T_MIN: f32 = 0.05;
@@ -133,6 +151,11 @@ pub(super) fn track(
     // the working size, and a frame-to-frame motion is a few pixels there.
     let half = level_size(pp.work, 1);
     let quarter = level_size(half, 1);
+    // The network's depth range corrected first (`direct::DepthWarp`), for everything after:
+    // the tracking, the rebuilt set, the depth prior.
+    let gamma = depth_exponent(&pyramids(pp, fitted, half), pp.extent);
+    warp_depths(pp, pp.extent, gamma);
+    let pyramids = pyramids(pp, fitted, half);
     // Per frame: (recording, depth), each at half and a quarter of the working size.
     type Levels = ([Vec<f32>; 2], [Vec<f32>; 2]);
     let levels: Vec<Levels> = pp
@@ -152,10 +175,12 @@ pub(super) fn track(
     cfg_t.medium = MediumRefine::Off;
     cfg_t.depth_prior = 0.0;
     let old_poses = pp.params.poses.clone();
+    let as_is = DepthWarp::fixed(pp.extent, 1.0);
     let mut velocity: Option<[[f64; 4]; 4]> = None;
     let mut steps_len: Vec<f64> = Vec::new();
-    for pair in fitted.windows(2) {
+    for (n, pair) in fitted.windows(2).enumerate() {
         let (a, b) = (pair[0], pair[1]);
+        let (pyr_a, pyr_b) = (&pyramids[n], &pyramids[n + 1]);
         let fa = &pp.frames[a];
         // Frame a at half the working size, every pixel: what b is fitted against.
         let k = intrinsics_at(&pp.params, a, half.0);
@@ -184,18 +209,26 @@ pub(super) fn track(
             let e = evaluate(probe, 0, 0, 0, size, &tb[level], &pb[level], &cfg_t)?;
             Ok(e.fl.loss)
         };
-        // The start: a's pose moved by the last step's motion, or a's pose (whichever renders
-        // b better at half size): one bad step must not be extrapolated.
-        let mut start = (loss_at(&probe, 1)?, pp.params.poses[a]);
-        let start_identity = loss_at(&probe, 0)?;
+        // The start of the direct alignment: no motion, or the last step's motion again
+        // (constant velocity), whichever warps a onto b better at the coarsest level: one bad
+        // step must not be extrapolated.
+        let coarsest = pyr_a.levels.len() - 1;
+        let mut start = IDENTITY;
         if let Some(v) = velocity {
-            probe.poses[0] = mul4(&v, &pp.params.poses[a]);
-            let l = loss_at(&probe, 1)?;
-            if l < start.0 {
-                start = (l, probe.poses[0]);
+            let still = direct::cost(pyr_a, pyr_b, coarsest, &start, &as_is);
+            if direct::cost(pyr_a, pyr_b, coarsest, &v, &as_is) < still {
+                start = v;
             }
         }
-        probe.poses[0] = start.1;
+        let aligned = direct::align(pyr_a, pyr_b, start, as_is, DIRECT_ITERS);
+        let moved = if aligned.cost_after <= aligned.cost_before {
+            aligned.b_from_a
+        } else {
+            start
+        };
+        // Then the rasterizer's pose gradient polishes it, kept only if it renders b better.
+        let direct_pose = mul4(&moved, &pp.params.poses[a]);
+        probe.poses[0] = direct_pose;
         let before = loss_at(&probe, 0)?;
         fit_pose(&mut probe, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)?;
         let after = loss_at(&probe, 0)?;
@@ -203,7 +236,7 @@ pub(super) fn track(
         pp.params.poses[b] = if finite && after <= before {
             probe.poses[0]
         } else {
-            start.1
+            direct_pose
         };
         // b_from_a: the motion of this step, assumed again for the next unless it is far
         // longer than the steps so far (then no motion is assumed).
@@ -219,7 +252,9 @@ pub(super) fn track(
         tracing::debug!(
             a,
             b,
-            identity = start_identity,
+            direct_before = aligned.cost_before,
+            direct_after = aligned.cost_after,
+            inside = aligned.inside,
             before,
             after,
             len,
@@ -246,6 +281,67 @@ pub(super) fn track(
     rebuild_static(pp, fitted, cfg);
     carry_dynamic(&mut pp.params, &old_poses);
     Ok(())
+}
+
+/// The fitted frames' pyramids for the direct alignment, from half the working size down,
+/// without the pixels the network calls dynamic: a large fish moving its own way pulls the
+/// camera's motion with it (coral_201 frame 12: 1.2 degrees found of 7.9 with the true depth
+/// and no mask, 5.6 with the mask).
+fn pyramids(pp: &Prepared, fitted: &[usize], half: (usize, usize)) -> Vec<Pyramid> {
+    let (in_w, in_h) = pp.params.input_size;
+    fitted
+        .iter()
+        .map(|&i| {
+            let f = &pp.frames[i];
+            let k = intrinsics_at(&pp.params, i, half.0);
+            let prob = super::resize_area(&pp.net_prob[i], in_w, in_h, 1, half.0, half.1);
+            let depth: Vec<f32> = f.prior[1]
+                .iter()
+                .zip(&prob)
+                .map(|(&z, &q)| if q > DYNAMIC_PROB { 0.0 } else { z })
+                .collect();
+            Pyramid::new(&f.target[1], &depth, half, k, DIRECT_LEVELS)
+        })
+        .collect()
+}
+
+/// The exponent that corrects the network's depth range (`direct::DepthWarp`, about `z_ref`):
+/// the median over neighbouring fitted frames of the exponent fitted with their motion, from no
+/// motion; 1 where no pair lowered its cost.
+fn depth_exponent(pyramids: &[Pyramid], z_ref: f64) -> f64 {
+    let free = DepthWarp {
+        z_ref,
+        gamma: 1.0,
+        free: true,
+    };
+    let gammas: Vec<f64> = pyramids
+        .windows(2)
+        .filter_map(|ab| {
+            let got = direct::align(&ab[0], &ab[1], IDENTITY, free, DIRECT_ITERS);
+            (got.cost_after < got.cost_before).then_some(got.warp.gamma)
+        })
+        .collect();
+    let gamma = if gammas.is_empty() {
+        1.0
+    } else {
+        super::median(gammas.clone())
+    };
+    tracing::info!(gamma, pairs = gammas.len(), "depth range exponent");
+    gamma
+}
+
+/// Every frame's network depth (both levels) warped by `z_ref (z / z_ref)^gamma`.
+fn warp_depths(pp: &mut Prepared, z_ref: f64, gamma: f64) {
+    let warp = DepthWarp::fixed(z_ref, gamma);
+    for f in &mut pp.frames {
+        for level in &mut f.prior {
+            for z in level.iter_mut() {
+                if *z > 0.0 && z.is_finite() {
+                    *z = warp.apply(f64::from(*z)) as f32;
+                }
+            }
+        }
+    }
 }
 
 /// The static set from every fitted frame's depth and restored colour in its tracked pose, at
