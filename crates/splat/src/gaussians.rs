@@ -128,6 +128,23 @@ impl<T: Real> Gaussians<T> {
         o
     }
 
+    /// The same Gaussians with SH of degree `degree`: higher coefficients dropped, missing ones
+    /// zero.
+    pub fn with_sh_degree(&self, degree: usize) -> Gaussians<T> {
+        let (k0, k1) = (self.num_coeffs(), num_sh_coeffs(degree));
+        let mut out = self.clone();
+        out.sh_degree = degree;
+        out.sh = Vec::with_capacity(3 * k1 * self.len());
+        for h in self.sh.chunks_exact(3 * k0) {
+            for j in 0..k1 {
+                for c in 0..3 {
+                    out.sh.push(if j < k0 { h[3 * j + c] } else { T::c(0.0) });
+                }
+            }
+        }
+        out
+    }
+
     /// Appends the Gaussians of `other` (same SH degree required).
     pub fn extend(&mut self, other: &Gaussians<T>) -> Result<()> {
         if other.sh_degree != self.sh_degree {

@@ -111,9 +111,20 @@ fn unpack_rotation(r: [u8; 4]) -> [f32; 4] {
     q
 }
 
-/// The uncompressed `.spz` bytes of `g` (header and packed attributes).
+/// The highest SH degree the format holds (the reference loader and Spark refuse more).
+pub const MAX_SH_DEGREE: usize = 3;
+
+/// The uncompressed `.spz` bytes of `g` (header and packed attributes); harmonics above
+/// [`MAX_SH_DEGREE`] are dropped (our feed-forward scenes carry degree 4).
 pub fn pack(g: &Gaussians<f32>) -> Result<Vec<u8>> {
     g.validate()?;
+    let truncated;
+    let g = if g.sh_degree > MAX_SH_DEGREE {
+        truncated = g.with_sh_degree(MAX_SH_DEGREE);
+        &truncated
+    } else {
+        g
+    };
     let n = g.len();
     let degree = g.sh_degree;
     let k = num_sh_coeffs(degree);
@@ -185,8 +196,9 @@ pub fn unpack(name: &Path, data: &[u8]) -> Result<Gaussians<f32>> {
     let n = word(8) as usize;
     let degree = data[12] as usize;
     let fractional = data[13];
+    // Degree 4 is beyond the format but was written by NemoSplat-rs before 2026-12-17.
     if degree > 4 {
-        return Err(bad(format!("SH degree {degree} (0 to 4 are allowed)")));
+        return Err(bad(format!("SH degree {degree} (0 to 3 are allowed)")));
     }
     if fractional > 23 {
         return Err(bad(format!("{fractional} fractional bits (at most 23)")));
@@ -302,6 +314,37 @@ pub fn read_spz(path: &Path) -> Result<Gaussians<f32>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Degree 4 is beyond the format: it is written as degree 3, the first 16 coefficients kept.
+    #[test]
+    fn degree_four_is_written_as_degree_three() {
+        let mut g = Gaussians::<f32>::empty(4);
+        let k = num_sh_coeffs(4);
+        for i in 0..5 {
+            g.means.extend([0.1 * i as f32, 0.2, 1.0]);
+            g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
+            g.log_scales.extend([-3.0; 3]);
+            g.opacity_logits.push(0.5);
+            g.sh.extend((0..3 * k).map(|j| 0.01 * ((j + i) % 7) as f32));
+        }
+        let bytes = pack(&g).unwrap_or_else(|e| panic!("pack: {e}"));
+        assert_eq!(bytes[12], 3, "the header's degree");
+        let back = unpack(Path::new("t.spz"), &bytes).unwrap_or_else(|e| panic!("unpack: {e}"));
+        assert_eq!(back.sh_degree, 3, "read back at degree 3");
+        let want = g.with_sh_degree(3);
+        // The harmonics above the DC are bytes of 1/128 on buckets of 8 (degree 1) or 16
+        // (degrees 2 and 3): off by at most half a bucket and half a byte, 1/16 + 1/256.
+        let worst = back
+            .sh
+            .chunks_exact(3 * 16)
+            .zip(want.sh.chunks_exact(3 * 16))
+            .flat_map(|(a, b)| a[3..].iter().zip(&b[3..]).map(|(x, y)| (x - y).abs()))
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst <= 1.0 / 16.0 + 1.0 / 256.0 + 1e-6,
+            "harmonics off by {worst}"
+        );
+    }
 
     #[test]
     fn rotations_survive_the_smallest_three_packing() {

@@ -271,22 +271,6 @@ pub fn resize_area(img: &[f32], w: usize, h: usize, c: usize, ow: usize, oh: usi
     out
 }
 
-/// `g` with SH of degree `degree` (higher coefficients dropped, missing ones zero).
-pub fn with_sh_degree(g: &Gaussians<f32>, degree: usize) -> Gaussians<f32> {
-    let (k0, k1) = (g.num_coeffs(), nemosplat_splat::num_sh_coeffs(degree));
-    let mut out = g.clone();
-    out.sh_degree = degree;
-    out.sh = Vec::with_capacity(3 * k1 * g.len());
-    for h in g.sh.chunks_exact(3 * k0) {
-        for j in 0..k1 {
-            for c in 0..3 {
-                out.sh.push(if j < k0 { h[3 * j + c] } else { 0.0 });
-            }
-        }
-    }
-    out
-}
-
 /// `a ∪ b` (same SH degree).
 pub fn concat(a: &Gaussians<f32>, b: &Gaussians<f32>) -> Gaussians<f32> {
     let mut g = a.clone();
@@ -821,15 +805,14 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
     let fx = median(rec.frames.iter().map(|f| f.intrinsics.fx).collect());
     let fy = median(rec.frames.iter().map(|f| f.intrinsics.fy).collect());
     let params = SceneParams {
-        static_g: with_sh_degree(
-            &budget::merge_to_budget(rec.scene.static_set(), cfg.init_gaussians).to_splat(),
-            cfg.sh_degree,
-        ),
+        static_g: budget::merge_to_budget(rec.scene.static_set(), cfg.init_gaussians)
+            .to_splat()
+            .with_sh_degree(cfg.sh_degree),
         dynamic: rec
             .scene
             .dynamic
             .iter()
-            .map(|d| with_sh_degree(&d.to_splat(), cfg.sh_degree))
+            .map(|d| d.to_splat().with_sh_degree(cfg.sh_degree))
             .collect(),
         poses: rec.frames.iter().map(|f| f.cam_from_world).collect(),
         fx,

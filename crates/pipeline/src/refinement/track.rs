@@ -379,7 +379,7 @@ fn rebuild_static(pp: &mut Prepared, fitted: &[usize], cfg: &RefineConfig) {
         })
         .collect();
     let g = drop_free_space(&g, &views, (w, h));
-    pp.params.static_g = super::with_sh_degree(&g, cfg.sh_degree);
+    pp.params.static_g = g.with_sh_degree(cfg.sh_degree);
 }
 
 /// A point nearer than this fraction of a frame's depth there is in that frame's free space.
