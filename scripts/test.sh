@@ -9,6 +9,8 @@ bash scripts/fetch_lpips.sh
 bash scripts/fetch_minilm.sh
 # Video input is decoded by the system ffmpeg (installed from Debian's package when missing).
 bash scripts/ensure_ffmpeg.sh
+# The viewer's browser test needs Debian's chromium and playwright-core (npm, pinned).
+bash scripts/ensure_browser.sh
 cargo fmt --all -- --check
 cargo clippy --release --locked --workspace --all-targets -- -D warnings
 cargo test --release --locked --workspace 2>&1 | tee target/test-output.log

@@ -17,6 +17,7 @@ mod refine_cmd;
 mod render_cmd;
 mod synth_cmd;
 mod train_cmd;
+mod view_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -61,6 +62,9 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Choose the dynamic-mask threshold tau on validation reconstructions (calibration.md).
     Calibrate(calibrate_cmd::CalibrateArgs),
+    /// Serve a reconstruction as a web page: the 4D scene in the browser (Spark), with the
+    /// water, the input cameras and the recorded frames.
+    View(view_cmd::ViewArgs),
     /// Benchmarks that print a table of medians and peak memory.
     #[command(subcommand)]
     Bench(bench_cmd::BenchCommand),
@@ -112,5 +116,6 @@ fn dispatch(command: &Command) -> Result<()> {
         Command::Demo(d) => demo_cmd::run(d),
         Command::Calibrate(c) => calibrate_cmd::run(c),
         Command::Refine(r) => refine_cmd::run(r),
+        Command::View(v) => view_cmd::run(v),
     }
 }
