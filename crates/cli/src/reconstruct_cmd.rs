@@ -353,11 +353,13 @@ pub struct RefineFlags {
     /// The multi-view split update [default: off; it lowers the mask IoU as built].
     #[arg(long, value_enum)]
     pub refine_split: Option<ToggleArg>,
-    /// Photometric frame-to-frame pose tracking before the refinement, with the static set
-    /// rebuilt in the tracked poses [default: off: it helps slow paths and breaks fast orbits,
-    /// see docs/BENCHMARKS.md; never with --refine-camera off].
+    /// Frame-to-frame pose tracking before the refinement, with the static set rebuilt in the
+    /// tracked poses: `direct` (image alignment, follows fast motion), `photometric` (the
+    /// rasterizer's pose gradient alone, slow paths) [default: off: tracking helps slow paths
+    /// but its rebuilt scene renders fast orbits worse, see docs/BENCHMARKS.md; never with
+    /// --refine-camera off].
     #[arg(long, value_enum)]
-    pub refine_track: Option<ToggleArg>,
+    pub refine_track: Option<PoseTracking>,
 }
 
 /// An ablation switch.
@@ -401,11 +403,7 @@ pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
         };
     }
     if let Some(t) = a.refine_track {
-        c.track = if on(t) {
-            PoseTracking::Photometric
-        } else {
-            PoseTracking::Off
-        };
+        c.track = t;
     }
     if let Some(t) = a.refine_split {
         c.split = if on(t) {

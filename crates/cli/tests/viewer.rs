@@ -101,34 +101,31 @@ fn the_viewer_renders_input_cameras_like_our_cpu_renderer_in_chromium() {
 
     // The server: the page, the manifest, the scene; paths out of the folder and other methods
     // refused.
-    assert_eq!(status_of(&addr, "GET / HTTP/1.1\r\n\r\n"), 200, "the page");
-    assert_eq!(
-        status_of(&addr, "GET /manifest.json HTTP/1.1\r\n\r\n"),
-        200,
-        "the manifest"
-    );
-    assert_eq!(
-        status_of(&addr, "GET /recon/scene/static.spz HTTP/1.1\r\n\r\n"),
-        200,
-        "the static scene"
-    );
-    for bad in [
-        "GET /recon/../gt/sequence.json HTTP/1.1\r\n\r\n",
-        "GET /recon/%2e%2e/gt/sequence.json HTTP/1.1\r\n\r\n",
-        "GET /recon//etc/passwd HTTP/1.1\r\n\r\n",
+    for (request, status, what) in [
+        ("GET / HTTP/1.1", 200, "the page"),
+        ("GET /manifest.json HTTP/1.1", 200, "the manifest"),
+        (
+            "GET /recon/scene/static.spz HTTP/1.1",
+            200,
+            "the static scene",
+        ),
+        (
+            "GET /recon/../gt/sequence.json HTTP/1.1",
+            403,
+            "a path out of the folder",
+        ),
+        (
+            "GET /recon/%2e%2e/gt/sequence.json HTTP/1.1",
+            403,
+            "an escaped one",
+        ),
+        ("GET /recon//etc/passwd HTTP/1.1", 403, "an absolute one"),
+        ("POST / HTTP/1.1", 405, "another method"),
+        ("GET /recon/no-such-file HTTP/1.1", 404, "a missing file"),
     ] {
-        assert_eq!(status_of(&addr, bad), 403, "{bad:?} must be refused");
+        let got = status_of(&addr, &format!("{request}\r\n\r\n"));
+        assert_eq!(got, status, "{what}: {request:?}");
     }
-    assert_eq!(
-        status_of(&addr, "POST / HTTP/1.1\r\n\r\n"),
-        405,
-        "POST is refused"
-    );
-    assert_eq!(
-        status_of(&addr, "GET /recon/no-such-file HTTP/1.1\r\n\r\n"),
-        404,
-        "a missing file"
-    );
 
     // The browser, at input cameras 1 and 3, water on and off.
     let shots = tmp.path().join("shots");
@@ -163,4 +160,20 @@ fn the_viewer_renders_input_cameras_like_our_cpu_renderer_in_chromium() {
             );
         }
     }
+}
+
+/// A folder that is not a reconstruction is refused with one line naming it, before serving.
+#[test]
+fn view_refuses_a_folder_that_is_not_a_reconstruction() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = bin()
+        .args(["view", tmp.path().to_str().unwrap(), "--port", "0"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "view of an empty folder must fail");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(tmp.path().to_str().unwrap()) && err.trim().lines().count() == 1,
+        "one line naming the folder: {err}"
+    );
 }

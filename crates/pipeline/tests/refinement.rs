@@ -659,11 +659,10 @@ fn held_out_pixels_change_only_their_own_pose_and_same_seed_same_bytes() {
     );
 }
 
-/// The network's failure mode: every camera where the first one is. Photometric tracking (one
-/// optimisation step after it, so the tracking is what is measured) must bring the cameras most
-/// of the way back: tolerances in the closing note.
-#[test]
-fn tracking_recovers_cameras_that_did_not_move() {
+/// The network's failure mode: every camera where the first one is. Tracking (one optimisation
+/// step after it, so the tracking is what is measured) must bring the cameras back by at least
+/// `1 - keep` of the centre error without turning them further; tolerances in the closing note.
+fn tracking_recovers_cameras_that_did_not_move(mode: PoseTracking, keep: f64) {
     let tmp = tempfile::tempdir().unwrap();
     // Tracked at half the working size: 160x120 here.
     let (gt, recorded) = tiny_at(&tmp.path().join("gt"), 320, 240);
@@ -687,22 +686,37 @@ fn tracking_recovers_cameras_that_did_not_move() {
     let before = err(&rec);
     let cfg = RefineConfig {
         steps: 1,
-        track: PoseTracking::Photometric,
+        track: mode,
         ..RefineConfig::default()
     };
     refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
     let after = err(&rec);
-    eprintln!("mean rotation / centre error {before:?} -> {after:?}");
+    eprintln!("{mode:?}: mean rotation / centre error {before:?} -> {after:?}");
     assert!(
-        after.1 < 0.5 * before.1,
-        "centre error {:.4} -> {:.4}",
+        after.1 < keep * before.1,
+        "{mode:?}: centre error {:.4} -> {:.4}",
         before.1,
         after.1
     );
     assert!(
         after.0 <= before.0 + 0.01,
-        "rotation error {:.4} -> {:.4} rad",
+        "{mode:?}: rotation error {:.4} -> {:.4} rad",
         before.0,
         after.0
     );
+}
+
+/// The rasterizer's pose fit alone: the centre error at least halved (measured 0.40 -> below
+/// 0.20 on this tiny scene).
+#[test]
+fn photometric_tracking_recovers_cameras_that_did_not_move() {
+    tracking_recovers_cameras_that_did_not_move(PoseTracking::Photometric, 0.5);
+}
+
+/// Direct alignment first (for large motions; unit tests in `refinement::direct`): on this
+/// tiny scene's small motions it lands a little further off than the rasterizer alone
+/// (measured 0.40 -> 0.23), so the bound is a third of the error removed.
+#[test]
+fn direct_tracking_recovers_cameras_that_did_not_move() {
+    tracking_recovers_cameras_that_did_not_move(PoseTracking::Direct, 0.67);
 }

@@ -1382,7 +1382,7 @@ pub fn refine(
     rec.feed_forward_thumbs = feed_forward_thumbs(rec)?;
     let t_prep = t0.elapsed().as_secs_f64();
     let tt = Instant::now();
-    if cfg.track == PoseTracking::Photometric && cfg.camera == CameraRefine::PosesAndFocal {
+    if cfg.track != PoseTracking::Off && cfg.camera == CameraRefine::PosesAndFocal {
         track::track(&mut pp, &fitted, cfg.track_steps, cfg)?;
     }
     let t_track = tt.elapsed().as_secs_f64();

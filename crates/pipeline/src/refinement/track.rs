@@ -22,16 +22,23 @@ use nemosplat_splat::quat::{rotmat_from_unit_wxyz, wxyz_from_rotmat};
 use nemosplat_splat::sh::SH_C0;
 use nemosplat_splat::Gaussians;
 
-/// Whether the cameras are tracked photometrically before the refinement.
+/// Whether and how the cameras are tracked before the refinement.
 ///
 /// Off by default: measured on the 6 held-out sequences (`docs/BENCHMARKS.md`), on the Boulder
-/// and Deepsea paths it lowers the ATE 3.5-5x and lifts the novel views (boulder_202 +4.9 dB),
-/// but on the Coral orbit (7.4 degrees a frame) the tracked trajectory stays wrong and the
-/// rebuilt scene's depth and restoration break (AbsRel 0.26 -> 4.5, restored J -4 dB).
+/// and Deepsea paths tracking lowers the ATE 3.5-5x and lifts the novel views (boulder_202
+/// +4.9 dB), but on the Coral orbit (7.4 degrees a frame) the scene rebuilt in the tracked
+/// poses renders worse than the refined feed-forward scene, even where [`Self::Direct`] finds
+/// the path (coral_201 ATE 3.39 -> 0.98).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum PoseTracking {
-    /// Frame to frame, then the static set is rebuilt in the tracked poses (module doc).
+    /// Direct image alignment ([`super::direct`]) with a fitted depth-range exponent, then the
+    /// rasterizer's polish, keeping whichever of it and the photometric start renders the next
+    /// frame better; follows large motions (module doc).
+    Direct,
+    /// The rasterizer's pose gradient alone from no motion or constant velocity (30 Adam steps
+    /// a frame cover about 2 degrees: slow paths only).
     Photometric,
     /// The network's poses and static set are the start.
     #[default]
@@ -144,6 +151,7 @@ pub(super) fn track(
     steps: usize,
     cfg: &RefineConfig,
 ) -> Result<()> {
+    let direct = cfg.track == PoseTracking::Direct;
     if fitted.len() < 2 {
         return Ok(());
     }
@@ -153,9 +161,15 @@ pub(super) fn track(
     let quarter = level_size(half, 1);
     // The network's depth range corrected first (`direct::DepthWarp`), for everything after:
     // the tracking, the rebuilt set, the depth prior.
-    let gamma = depth_exponent(&pyramids(pp, fitted, half), pp.extent);
-    warp_depths(pp, pp.extent, gamma);
-    let pyramids = pyramids(pp, fitted, half);
+    if direct {
+        let gamma = depth_exponent(&pyramids(pp, fitted, half), pp.extent);
+        warp_depths(pp, pp.extent, gamma);
+    }
+    let pyramids = if direct {
+        pyramids(pp, fitted, half)
+    } else {
+        Vec::new()
+    };
     // Per frame: (recording, depth), each at half and a quarter of the working size.
     type Levels = ([Vec<f32>; 2], [Vec<f32>; 2]);
     let levels: Vec<Levels> = pp
@@ -180,7 +194,6 @@ pub(super) fn track(
     let mut steps_len: Vec<f64> = Vec::new();
     for (n, pair) in fitted.windows(2).enumerate() {
         let (a, b) = (pair[0], pair[1]);
-        let (pyr_a, pyr_b) = (&pyramids[n], &pyramids[n + 1]);
         let fa = &pp.frames[a];
         // Frame a at half the working size, every pixel: what b is fitted against.
         let k = intrinsics_at(&pp.params, a, half.0);
@@ -209,35 +222,40 @@ pub(super) fn track(
             let e = evaluate(probe, 0, 0, 0, size, &tb[level], &pb[level], &cfg_t)?;
             Ok(e.fl.loss)
         };
-        // The start of the direct alignment: no motion, or the last step's motion again
-        // (constant velocity), whichever warps a onto b better at the coarsest level: one bad
-        // step must not be extrapolated.
-        let coarsest = pyr_a.levels.len() - 1;
+        // Two starts, each polished by the rasterizer's pose gradient, the one that renders b
+        // better kept: (1) no motion or the last step's motion again (constant velocity),
+        // whichever renders b better at half size, as before the direct alignment; (2) the
+        // direct alignment from the start of (1) in its own cost. (2) follows large motions
+        // that 30 Adam steps cannot (the Coral orbit); (1) stays where the warp of a's pixels,
+        // coarser than the render, lands further off (small motions: the tiny-scene test).
         let mut start = IDENTITY;
         if let Some(v) = velocity {
-            let still = direct::cost(pyr_a, pyr_b, coarsest, &start, &as_is);
-            if direct::cost(pyr_a, pyr_b, coarsest, &v, &as_is) < still {
+            probe.poses[0] = pp.params.poses[a];
+            let still = loss_at(&probe, 1)?;
+            probe.poses[0] = mul4(&v, &pp.params.poses[a]);
+            if loss_at(&probe, 1)? < still {
                 start = v;
             }
         }
-        let aligned = direct::align(pyr_a, pyr_b, start, as_is, DIRECT_ITERS);
-        let moved = if aligned.cost_after <= aligned.cost_before {
-            aligned.b_from_a
-        } else {
-            start
-        };
-        // Then the rasterizer's pose gradient polishes it, kept only if it renders b better.
-        let direct_pose = mul4(&moved, &pp.params.poses[a]);
-        probe.poses[0] = direct_pose;
-        let before = loss_at(&probe, 0)?;
-        fit_pose(&mut probe, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)?;
-        let after = loss_at(&probe, 0)?;
-        let finite = probe.poses[0].iter().flatten().all(|x| x.is_finite());
-        pp.params.poses[b] = if finite && after <= before {
-            probe.poses[0]
-        } else {
-            direct_pose
-        };
+        let aligned = direct
+            .then(|| direct::align(&pyramids[n], &pyramids[n + 1], start, as_is, DIRECT_ITERS));
+        let mut best: Option<([[f64; 4]; 4], f64)> = None;
+        let starts = [
+            Some(start),
+            aligned.map(|al| al.b_from_a).filter(|m| *m != start),
+        ];
+        for motion in starts.into_iter().flatten() {
+            probe.poses[0] = mul4(&motion, &pp.params.poses[a]);
+            let polished = polish(&mut probe, &loss_at, |p| {
+                fit_pose(p, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)
+            })?;
+            if best.is_none_or(|(_, l)| polished.1 < l) {
+                best = Some(polished);
+            }
+        }
+        if let Some((pose, _)) = best {
+            pp.params.poses[b] = pose;
+        }
         // b_from_a: the motion of this step, assumed again for the next unless it is far
         // longer than the steps so far (then no motion is assumed).
         let motion = mul4(&pp.params.poses[b], &invert_rigid(&pp.params.poses[a]));
@@ -252,11 +270,8 @@ pub(super) fn track(
         tracing::debug!(
             a,
             b,
-            direct_before = aligned.cost_before,
-            direct_after = aligned.cost_after,
-            inside = aligned.inside,
-            before,
-            after,
+            direct_before = aligned.map(|al| al.cost_before),
+            direct_after = aligned.map(|al| al.cost_after),
             len,
             "tracked"
         );
@@ -283,6 +298,25 @@ pub(super) fn track(
     Ok(())
 }
 
+/// `probe`'s pose polished by `fit` and the loss `loss_at` (level 0) then; the pose as it was
+/// when the polish did not lower the loss or left a non-finite pose.
+fn polish(
+    probe: &mut SceneParams,
+    loss_at: &impl Fn(&SceneParams, usize) -> Result<f64>,
+    fit: impl FnOnce(&mut SceneParams) -> Result<()>,
+) -> Result<([[f64; 4]; 4], f64)> {
+    let start = probe.poses[0];
+    let before = loss_at(probe, 0)?;
+    fit(probe)?;
+    let after = loss_at(probe, 0)?;
+    let finite = probe.poses[0].iter().flatten().all(|x| x.is_finite());
+    Ok(if finite && after <= before {
+        (probe.poses[0], after)
+    } else {
+        (start, before)
+    })
+}
+
 /// The fitted frames' pyramids for the direct alignment, from half the working size down,
 /// without the pixels the network calls dynamic: a large fish moving its own way pulls the
 /// camera's motion with it (coral_201 frame 12: 1.2 degrees found of 7.9 with the true depth
@@ -307,28 +341,51 @@ fn pyramids(pp: &Prepared, fitted: &[usize], half: (usize, usize)) -> Vec<Pyrami
 
 /// The exponent that corrects the network's depth range (`direct::DepthWarp`, about `z_ref`):
 /// the median over neighbouring fitted frames of the exponent fitted with their motion, from no
-/// motion; 1 where no pair lowered its cost.
+/// motion. It is kept only where it explains the pairs better than the depth as it is: the
+/// summed cost with the exponent free must be at least [`GAMMA_GAIN`] below the cost with it
+/// held at 1 (a depth that is right in range, as the oracle's, keeps 1; a fitted exponent there
+/// only chases noise and was measured to move the cameras further from the truth); else 1.
 fn depth_exponent(pyramids: &[Pyramid], z_ref: f64) -> f64 {
     let free = DepthWarp {
         z_ref,
         gamma: 1.0,
         free: true,
     };
-    let gammas: Vec<f64> = pyramids
-        .windows(2)
-        .filter_map(|ab| {
-            let got = direct::align(&ab[0], &ab[1], IDENTITY, free, DIRECT_ITERS);
-            (got.cost_after < got.cost_before).then_some(got.warp.gamma)
-        })
-        .collect();
-    let gamma = if gammas.is_empty() {
+    let as_is = DepthWarp::fixed(z_ref, 1.0);
+    let (mut cost_free, mut cost_fixed) = (0.0, 0.0);
+    let mut gammas = Vec::new();
+    for ab in pyramids.windows(2) {
+        let fixed = direct::align(&ab[0], &ab[1], IDENTITY, as_is, DIRECT_ITERS);
+        let got = direct::align(&ab[0], &ab[1], IDENTITY, free, DIRECT_ITERS);
+        if got.cost_after.is_finite() && fixed.cost_after.is_finite() {
+            cost_free += got.cost_after;
+            cost_fixed += fixed.cost_after;
+            gammas.push(got.warp.gamma);
+        }
+    }
+    let fitted = if gammas.is_empty() {
         1.0
     } else {
         super::median(gammas.clone())
     };
-    tracing::info!(gamma, pairs = gammas.len(), "depth range exponent");
+    let gamma = if cost_free < (1.0 - GAMMA_GAIN) * cost_fixed {
+        fitted
+    } else {
+        1.0
+    };
+    tracing::info!(
+        gamma,
+        fitted,
+        cost_free,
+        cost_fixed,
+        pairs = gammas.len(),
+        "depth range exponent"
+    );
     gamma
 }
+
+/// The fraction of the pairs' cost that a fitted depth exponent must save to be used.
+const GAMMA_GAIN: f64 = 0.05;
 
 /// Every frame's network depth (both levels) warped by `z_ref (z / z_ref)^gamma`.
 fn warp_depths(pp: &mut Prepared, z_ref: f64, gamma: f64) {
