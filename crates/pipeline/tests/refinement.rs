@@ -715,7 +715,7 @@ fn photometric_tracking_recovers_cameras_that_did_not_move() {
 
 /// Direct alignment first (for large motions; unit tests in `refinement::direct`): on this
 /// tiny scene's small motions it lands a little further off than the rasterizer alone
-/// (measured 0.40 -> 0.23), so the bound is a third of the error removed.
+/// (measured 0.40 -> 0.202, against 0.192), so the bound is a third of the error removed.
 #[test]
 fn direct_tracking_recovers_cameras_that_did_not_move() {
     tracking_recovers_cameras_that_did_not_move(PoseTracking::Direct, 0.67);

@@ -168,6 +168,8 @@ function remakeOrbit() {
   orbit.enabled = mode === "orbit";
 }
 const fly = new SparkControls({ canvas: renderer.domElement });
+// Spark moves 1 unit a second by default; our scenes are in the network's relative units.
+fly.fpsMovement.moveSpeed = 0.3 * orbitDistance;
 let mode = "orbit";
 
 function showSide(k) {

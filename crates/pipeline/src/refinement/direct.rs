@@ -195,7 +195,6 @@ fn linearise(
     b_from_a: &[[f64; 4]; 4],
     warp: &DepthWarp,
     with_system: bool,
-    outside: Option<f64>,
 ) -> System {
     let (w, h) = a.size;
     let [fxa, fya, cxa, cya] = a.k;
@@ -294,10 +293,7 @@ fn linearise(
         cost: if n == 0 || (inside as f64) < MIN_INSIDE * n as f64 {
             f64::INFINITY
         } else {
-            match outside {
-                Some(c) => (cost + 3.0 * c * (n - inside) as f64) / (3 * n) as f64,
-                None => cost / (3 * inside) as f64,
-            }
+            cost / (3 * inside) as f64
         },
         inside: if n == 0 {
             0.0
@@ -333,16 +329,7 @@ pub fn cost(
 ) -> f64 {
     let l = level.min(a.levels.len() - 1).min(b.levels.len() - 1);
     let empty = (Vec::new(), Vec::new());
-    linearise(
-        &a.levels[l],
-        &b.levels[l],
-        &empty,
-        b_from_a,
-        warp,
-        false,
-        None,
-    )
-    .cost
+    linearise(&a.levels[l], &b.levels[l], &empty, b_from_a, warp, false).cost
 }
 
 /// `b_from_a` refined from `start` by Levenberg-Marquardt, `iters` iterations a level from the
@@ -363,12 +350,7 @@ pub fn align(
         let (la, lb) = (&a.levels[l], &b.levels[l]);
         let grad = gradients(&lb.rgb, lb.size);
         let mut lambda = 1e-3;
-        // A pixel that leaves the view pays the mean cost of those inside at the level's start:
-        // leaving neither pays (the mean over those inside alone let the tracking push hard
-        // pixels out) nor costs more than staying (a high fixed price held every motion short).
-        let mean_inside = linearise(la, lb, &grad, &m, &warp, false, None).cost;
-        let outside = mean_inside.is_finite().then_some(mean_inside);
-        let mut sys = linearise(la, lb, &grad, &m, &warp, true, outside);
+        let mut sys = linearise(la, lb, &grad, &m, &warp, true);
         for _ in 0..iters {
             let mut damped = sys.h;
             for d in 0..7 {
@@ -381,7 +363,7 @@ pub fn align(
                 gamma: (warp.gamma + step[6]).clamp(GAMMA_RANGE.0, GAMMA_RANGE.1),
                 ..warp
             };
-            let next = linearise(la, lb, &grad, &cand, &cand_warp, true, outside);
+            let next = linearise(la, lb, &grad, &cand, &cand_warp, true);
             if next.cost < sys.cost {
                 let gain = (sys.cost - next.cost) / sys.cost.max(1e-12);
                 m = cand;
@@ -406,7 +388,6 @@ pub fn align(
         &m,
         &warp,
         false,
-        None,
     );
     Aligned {
         b_from_a: m,
@@ -537,9 +518,8 @@ mod tests {
             gamma: 1.2,
             free: true,
         };
-        let s = linearise(&a, &b, &grad, &m, &warp, true, None);
-        let n =
-            linearise(&a, &b, &grad, &m, &warp, false, None).inside * a.depth.len() as f64 * 3.0;
+        let s = linearise(&a, &b, &grad, &m, &warp, true);
+        let n = linearise(&a, &b, &grad, &m, &warp, false).inside * a.depth.len() as f64 * 3.0;
         for d in 0..7 {
             let e = 1e-5;
             let step = |sgn: f64| {
@@ -548,16 +528,7 @@ mod tests {
                     gamma: warp.gamma + if d == 6 { sgn * e } else { 0.0 },
                     ..warp
                 };
-                linearise(
-                    &a,
-                    &b,
-                    &grad,
-                    &super::super::apply_left(&m, xi),
-                    &w,
-                    false,
-                    None,
-                )
-                .cost
+                linearise(&a, &b, &grad, &super::super::apply_left(&m, xi), &w, false).cost
             };
             let fd = (step(1.0) - step(-1.0)) / (2.0 * e);
             let an = s.g[d] / n;

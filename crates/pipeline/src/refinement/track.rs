@@ -34,8 +34,7 @@ use nemosplat_splat::Gaussians;
 #[serde(rename_all = "snake_case")]
 pub enum PoseTracking {
     /// Direct image alignment ([`super::direct`]) with a fitted depth-range exponent, then the
-    /// rasterizer's polish, keeping whichever of it and the photometric start renders the next
-    /// frame better; follows large motions (module doc).
+    /// rasterizer's polish; follows large motions (module doc).
     Direct,
     /// The rasterizer's pose gradient alone from no motion or constant velocity (30 Adam steps
     /// a frame cover about 2 degrees: slow paths only).
@@ -222,40 +221,39 @@ pub(super) fn track(
             let e = evaluate(probe, 0, 0, 0, size, &tb[level], &pb[level], &cfg_t)?;
             Ok(e.fl.loss)
         };
-        // Two starts, each polished by the rasterizer's pose gradient, the one that renders b
-        // better kept: (1) no motion or the last step's motion again (constant velocity),
-        // whichever renders b better at half size, as before the direct alignment; (2) the
-        // direct alignment from the start of (1) in its own cost. (2) follows large motions
-        // that 30 Adam steps cannot (the Coral orbit); (1) stays where the warp of a's pixels,
-        // coarser than the render, lands further off (small motions: the tiny-scene test).
+        // The start: no motion, or the last step's motion again (constant velocity), whichever
+        // matches b better (one bad step must not be extrapolated): in the direct alignment's
+        // cost at its coarsest level for `Direct`, in the render at half size for
+        // `Photometric`. `Direct` then aligns from there. The rasterizer's pose gradient
+        // polishes the result, kept only if it renders b better.
         let mut start = IDENTITY;
         if let Some(v) = velocity {
-            probe.poses[0] = pp.params.poses[a];
-            let still = loss_at(&probe, 1)?;
-            probe.poses[0] = mul4(&v, &pp.params.poses[a]);
-            if loss_at(&probe, 1)? < still {
+            let better = if direct {
+                let (pa, pb) = (&pyramids[n], &pyramids[n + 1]);
+                let coarsest = pa.levels.len() - 1;
+                direct::cost(pa, pb, coarsest, &v, &as_is)
+                    < direct::cost(pa, pb, coarsest, &start, &as_is)
+            } else {
+                probe.poses[0] = pp.params.poses[a];
+                let still = loss_at(&probe, 1)?;
+                probe.poses[0] = mul4(&v, &pp.params.poses[a]);
+                loss_at(&probe, 1)? < still
+            };
+            if better {
                 start = v;
             }
         }
         let aligned = direct
             .then(|| direct::align(&pyramids[n], &pyramids[n + 1], start, as_is, DIRECT_ITERS));
-        let mut best: Option<([[f64; 4]; 4], f64)> = None;
-        let starts = [
-            Some(start),
-            aligned.map(|al| al.b_from_a).filter(|m| *m != start),
-        ];
-        for motion in starts.into_iter().flatten() {
-            probe.poses[0] = mul4(&motion, &pp.params.poses[a]);
-            let polished = polish(&mut probe, &loss_at, |p| {
-                fit_pose(p, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)
-            })?;
-            if best.is_none_or(|(_, l)| polished.1 < l) {
-                best = Some(polished);
-            }
-        }
-        if let Some((pose, _)) = best {
-            pp.params.poses[b] = pose;
-        }
+        let moved = match aligned {
+            Some(al) if al.cost_after <= al.cost_before => al.b_from_a,
+            _ => start,
+        };
+        probe.poses[0] = mul4(&moved, &pp.params.poses[a]);
+        let (pose, _) = polish(&mut probe, &loss_at, |p| {
+            fit_pose(p, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)
+        })?;
+        pp.params.poses[b] = pose;
         // b_from_a: the motion of this step, assumed again for the next unless it is far
         // longer than the steps so far (then no motion is assumed).
         let motion = mul4(&pp.params.poses[b], &invert_rigid(&pp.params.poses[a]));
@@ -341,51 +339,28 @@ fn pyramids(pp: &Prepared, fitted: &[usize], half: (usize, usize)) -> Vec<Pyrami
 
 /// The exponent that corrects the network's depth range (`direct::DepthWarp`, about `z_ref`):
 /// the median over neighbouring fitted frames of the exponent fitted with their motion, from no
-/// motion. It is kept only where it explains the pairs better than the depth as it is: the
-/// summed cost with the exponent free must be at least [`GAMMA_GAIN`] below the cost with it
-/// held at 1 (a depth that is right in range, as the oracle's, keeps 1; a fitted exponent there
-/// only chases noise and was measured to move the cameras further from the truth); else 1.
+/// motion; 1 where no pair lowered its cost.
 fn depth_exponent(pyramids: &[Pyramid], z_ref: f64) -> f64 {
     let free = DepthWarp {
         z_ref,
         gamma: 1.0,
         free: true,
     };
-    let as_is = DepthWarp::fixed(z_ref, 1.0);
-    let (mut cost_free, mut cost_fixed) = (0.0, 0.0);
-    let mut gammas = Vec::new();
-    for ab in pyramids.windows(2) {
-        let fixed = direct::align(&ab[0], &ab[1], IDENTITY, as_is, DIRECT_ITERS);
-        let got = direct::align(&ab[0], &ab[1], IDENTITY, free, DIRECT_ITERS);
-        if got.cost_after.is_finite() && fixed.cost_after.is_finite() {
-            cost_free += got.cost_after;
-            cost_fixed += fixed.cost_after;
-            gammas.push(got.warp.gamma);
-        }
-    }
-    let fitted = if gammas.is_empty() {
+    let gammas: Vec<f64> = pyramids
+        .windows(2)
+        .filter_map(|ab| {
+            let got = direct::align(&ab[0], &ab[1], IDENTITY, free, DIRECT_ITERS);
+            (got.cost_after < got.cost_before).then_some(got.warp.gamma)
+        })
+        .collect();
+    let gamma = if gammas.is_empty() {
         1.0
     } else {
         super::median(gammas.clone())
     };
-    let gamma = if cost_free < (1.0 - GAMMA_GAIN) * cost_fixed {
-        fitted
-    } else {
-        1.0
-    };
-    tracing::info!(
-        gamma,
-        fitted,
-        cost_free,
-        cost_fixed,
-        pairs = gammas.len(),
-        "depth range exponent"
-    );
+    tracing::info!(gamma, pairs = gammas.len(), "depth range exponent");
     gamma
 }
-
-/// The fraction of the pairs' cost that a fitted depth exponent must save to be used.
-const GAMMA_GAIN: f64 = 0.05;
 
 /// Every frame's network depth (both levels) warped by `z_ref (z / z_ref)^gamma`.
 fn warp_depths(pp: &mut Prepared, z_ref: f64, gamma: f64) {
