@@ -178,6 +178,17 @@ pub fn read_ply(path: &Path) -> Result<Gaussians<f32>> {
 }
 
 /// Parses the bytes of a 3DGS PLY file; `path` is only used in error messages.
+/// The SH degree of the Gaussian PLY `bytes` (named `path` in errors), from its header alone.
+pub fn sh_degree(path: &Path, bytes: &[u8]) -> Result<usize> {
+    let h = parse_header(path, bytes)?;
+    let vertex = h
+        .elements
+        .iter()
+        .find(|e| e.name == "vertex")
+        .ok_or_else(|| SplatError::file(path, "no `vertex` element"))?;
+    Ok(columns(path, vertex)?.degree)
+}
+
 pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians<f32>> {
     let err = |m: String| SplatError::file(path, m);
     let h = parse_header(path, bytes)?;

@@ -183,7 +183,7 @@ function showSide(k) {
 
 function applyFrame() {
   const k = state.t;
-  for (const [j, mesh] of dynamicMeshes) mesh.visible = false;
+  for (const mesh of dynamicMeshes.values()) mesh.visible = false;
   const dyn = state.showDynamic ? dynamicMesh(k) : null;
   if (dyn) dyn.visible = true;
   staticMesh.visible = state.showStatic;

@@ -16,8 +16,7 @@ use std::time::Duration;
 /// The request line and the whole header block may be at most this long.
 const MAX_HEAD: usize = 16 * 1024;
 
-/// An answer: status, content type, body (`None` for HEAD's length-only answer is decided
-/// when writing).
+/// An answer: status, content type, body (a HEAD request gets the header alone).
 struct Answer {
     status: u16,
     kind: &'static str,
@@ -174,10 +173,12 @@ fn read_for_browser(file: &Path) -> std::result::Result<Vec<u8>, String> {
     if file.extension().and_then(|e| e.to_str()) != Some("ply") {
         return Ok(bytes);
     }
-    let g = nemosplat_splat::ply::parse_ply(file, &bytes).map_err(|e| e.to_string())?;
-    if g.sh_degree <= BROWSER_SH_DEGREE {
+    // The header tells the degree: a large static PLY is passed on without being decoded.
+    let degree = nemosplat_splat::ply::sh_degree(file, &bytes).map_err(|e| e.to_string())?;
+    if degree <= BROWSER_SH_DEGREE {
         return Ok(bytes);
     }
+    let g = nemosplat_splat::ply::parse_ply(file, &bytes).map_err(|e| e.to_string())?;
     nemosplat_splat::ply::encode_ply(
         &g.with_sh_degree(BROWSER_SH_DEGREE),
         nemosplat_splat::ply::PlyFormat::BinaryLittleEndian,

@@ -270,6 +270,7 @@ pub(super) fn track(
             b,
             direct_before = aligned.map(|al| al.cost_before),
             direct_after = aligned.map(|al| al.cost_after),
+            inside = aligned.map(|al| al.inside),
             len,
             "tracked"
         );
