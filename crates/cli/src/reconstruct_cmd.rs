@@ -117,6 +117,10 @@ pub struct ReconstructArgs {
     /// Also write the static scene as Niantic's `.spz` (version 3), `scene/static.spz`.
     #[arg(long)]
     pub spz: bool,
+    /// Also write every Gaussian in one PLY with Spacetime-Gaussians temporal properties,
+    /// `scene/scene4d.ply` (a second copy of `static.ply` and `dynamic/`).
+    #[arg(long)]
+    pub scene4d: bool,
     /// Replace OUT if it exists (only once the new reconstruction is complete).
     #[arg(long)]
     pub force: bool,
@@ -166,6 +170,9 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
     rec.started = t0;
     if a.spz {
         rec.spz = outputs::SpzOutput::On;
+    }
+    if a.scene4d {
+        rec.scene4d = outputs::Scene4dOutput::On;
     }
     let summary = write_with_progress(&rec, &a.out, overwrite)?;
     let pred = Sequence::open(&a.out)?;
@@ -288,6 +295,9 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     }
     if a.spz {
         rec.spz = outputs::SpzOutput::On;
+    }
+    if a.scene4d {
+        rec.scene4d = outputs::Scene4dOutput::On;
     }
     rec.timings.insert(0, ("load model".into(), load_s));
     rec.started = t0;

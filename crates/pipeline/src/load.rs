@@ -140,6 +140,7 @@ pub fn load(dir: &Path) -> Result<Loaded> {
         holdout: None,
         feed_forward_thumbs: Vec::new(),
         spz: Default::default(),
+        scene4d: Default::default(),
     };
     let novel_stamps = match seq.heldout()? {
         Some(held) => held.meta.frames.iter().map(|f| f.stamp).collect(),

@@ -530,5 +530,6 @@ pub fn reconstruct(
         holdout: None,
         feed_forward_thumbs: Vec::new(),
         spz: Default::default(),
+        scene4d: Default::default(),
     })
 }

@@ -571,6 +571,7 @@ pub fn reconstruct(gt: &Sequence, cfg: &OracleConfig) -> Result<crate::outputs::
         holdout: None,
         feed_forward_thumbs: Vec::new(),
         spz: Default::default(),
+        scene4d: Default::default(),
     })
 }
 

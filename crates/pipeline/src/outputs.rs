@@ -12,7 +12,7 @@ use nemosplat_data::io::{write_f32_safetensors, write_rgb_png};
 use nemosplat_data::poses::Mat4;
 use nemosplat_data::{Layer, MaskKind, Overwrite, SequenceMeta, SequenceWriter};
 use nemosplat_medium::Medium;
-use nemosplat_scene::scene4d::{Content, Scene4D, Water};
+use nemosplat_scene::scene4d::{Scene4D, Water};
 use nemosplat_splat::ply::{encode_ply_with, PlyFormat};
 use nemosplat_splat::Camera;
 use serde::Serialize;
@@ -184,6 +184,18 @@ pub struct Reconstruction {
     pub feed_forward_thumbs: Vec<(usize, [Vec<f32>; 2])>,
     /// Whether `scene/static.spz` is written beside `scene/static.ply`.
     pub spz: SpzOutput,
+    /// Whether `scene/scene4d.ply` is written.
+    pub scene4d: Scene4dOutput,
+}
+
+/// `reconstruct --scene4d`: also every Gaussian in one PLY with Spacetime-Gaussians temporal
+/// properties (`scene/scene4d.ply`). Off by default: it repeats `static.ply` and `dynamic/`
+/// byte for byte (423 MB more for the demo's 1.1 M-Gaussian Coral scene, 5 s of writing).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Scene4dOutput {
+    #[default]
+    Off,
+    On,
 }
 
 /// `reconstruct --spz`: the static scene also as Niantic's `.spz` (version 3; the viewer loads
@@ -311,18 +323,12 @@ fn write_frame(
     let name = frame_name(i);
     let m = f.maps.load(w, h)?;
     let camera = &rec.scene.frames[i].camera;
-    let r = rec.scene.render(
-        camera,
-        Content::WithDynamicOf(i),
-        Water::With,
-        Some(&m.medium),
-    )?;
+    let (r, st) = rec
+        .scene
+        .render_with_static(camera, i, Water::With, Some(&m.medium))?;
     let observed = r.observed.clone().unwrap_or_default();
     writer.write_rgb(Layer::Images, &name, &observed)?;
     writer.write_rgb(Layer::Clean, &name, &r.clean)?;
-    let st = rec
-        .scene
-        .render(camera, Content::StaticOnly, Water::Without, None)?;
     writer.write_rgb(Layer::Static, &name, &st.clean)?;
     if let Some(j) = &m.restored {
         writer.write_rgb(Layer::Restored, &name, j)?;
@@ -426,21 +432,15 @@ fn write_novel_views(
         let name = frame_name(i);
         let near = nearest_frame(&rec.frames, v.stamp);
         let medium = rec.frames[near].maps.load(w, h)?.medium;
-        let full = rec.scene.render(
-            &v.camera,
-            Content::WithDynamicOf(near),
-            Water::With,
-            Some(&medium),
-        )?;
+        let (full, st) =
+            rec.scene
+                .render_with_static(&v.camera, near, Water::With, Some(&medium))?;
         held.write_rgb(
             Layer::Images,
             &name,
             &full.observed.clone().unwrap_or_default(),
         )?;
         held.write_rgb(Layer::Clean, &name, &full.clean)?;
-        let st = rec
-            .scene
-            .render(&v.camera, Content::StaticOnly, Water::Without, None)?;
         held.write_rgb(Layer::Static, &name, &st.clean)?;
         let k = Intrinsics {
             fx: v.camera.fx as f64,
@@ -472,7 +472,12 @@ fn write_novel_views(
 
 /// `scene/static.ply`, `scene/dynamic/NNNNNN.ply` and `scene/scene4d.ply` (every Gaussian with a
 /// temporal centre and scale, static ones timeless).
-fn write_scene_plys(sd: &Path, scene: &Scene4D, spz: SpzOutput) -> Result<()> {
+fn write_scene_plys(
+    sd: &Path,
+    scene: &Scene4D,
+    spz: SpzOutput,
+    scene4d: Scene4dOutput,
+) -> Result<()> {
     let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| -> Result<()> {
         let bytes = encode_ply_with(g, PlyFormat::BinaryLittleEndian, &[])
             .map_err(nemosplat_scene::SceneError::from)?;
@@ -483,15 +488,26 @@ fn write_scene_plys(sd: &Path, scene: &Scene4D, spz: SpzOutput) -> Result<()> {
         nemosplat_splat::spz::write_spz(&sd.join("static.spz"), scene.static_splat())
             .map_err(nemosplat_scene::SceneError::from)?;
     }
-    let mut all = scene.static_set().clone();
-    let n_frames = scene.dynamic.len().max(1) as f32;
-    let mut t_center = vec![0.5f32; scene.static_set().len()];
-    let mut t_scale = vec![1e6f32; scene.static_set().len()];
     for (i, d) in scene.dynamic.iter().enumerate() {
         ply(
             &sd.join("dynamic").join(format!("{}.ply", frame_name(i))),
             &d.to_splat(),
         )?;
+    }
+    if scene4d == Scene4dOutput::On {
+        write_scene4d_ply(&sd.join("scene4d.ply"), scene)?;
+    }
+    Ok(())
+}
+
+/// Every Gaussian in one PLY with `trbf_center` (the normalised time of a dynamic Gaussian's
+/// frame) and `trbf_scale` (half a frame); static ones at 0.5 with scale 1e6 (always visible).
+fn write_scene4d_ply(path: &Path, scene: &Scene4D) -> Result<()> {
+    let mut all = scene.static_set().clone();
+    let n_frames = scene.dynamic.len().max(1) as f32;
+    let mut t_center = vec![0.5f32; scene.static_set().len()];
+    let mut t_scale = vec![1e6f32; scene.static_set().len()];
+    for (i, d) in scene.dynamic.iter().enumerate() {
         all.extend(d)?;
         t_center.extend(std::iter::repeat_n((i as f32 + 0.5) / n_frames, d.len()));
         t_scale.extend(std::iter::repeat_n(0.5 / n_frames, d.len()));
@@ -502,7 +518,7 @@ fn write_scene_plys(sd: &Path, scene: &Scene4D, spz: SpzOutput) -> Result<()> {
         &[("trbf_center", &t_center), ("trbf_scale", &t_scale)],
     )
     .map_err(nemosplat_scene::SceneError::from)?;
-    nemosplat_data::io::write_atomic(&sd.join("scene4d.ply"), &ply4)?;
+    nemosplat_data::io::write_atomic(path, &ply4)?;
     Ok(())
 }
 
@@ -515,7 +531,7 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
 
 /// The outputs `summary.json` lists: the fixed ones, then the optional ones present in `dir`.
 fn output_list(dir: &Path, rec: &Reconstruction) -> Vec<String> {
-    const FIXED: [&str; 16] = [
+    const FIXED: [&str; 15] = [
         "images/",
         "clean/",
         "static/",
@@ -528,13 +544,17 @@ fn output_list(dir: &Path, rec: &Reconstruction) -> Vec<String> {
         "poses/colmap/",
         "scene/static.ply",
         "scene/dynamic/",
-        "scene/scene4d.ply",
         "media.json",
         "summary.json",
         "report.md",
     ];
     let mut out: Vec<String> = FIXED.iter().map(|s| s.to_string()).collect();
-    for opt in ["confidence/", "restored/", "scene/static.spz"] {
+    for opt in [
+        "confidence/",
+        "restored/",
+        "scene/static.spz",
+        "scene/scene4d.ply",
+    ] {
         if dir.join(opt).exists() {
             out.push(opt.into());
         }
@@ -709,7 +729,7 @@ pub fn write(
             progress(done + i, total)
         })?;
     }
-    write_scene_plys(&dir.join("scene"), &rec.scene, rec.spz)?;
+    write_scene_plys(&dir.join("scene"), &rec.scene, rec.spz, rec.scene4d)?;
     write_holdout(&dir, rec)?;
     write_refinement_curve(&dir, rec)?;
     write_json(

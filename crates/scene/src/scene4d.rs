@@ -10,7 +10,9 @@
 use crate::gaussian::GaussianSet;
 use crate::{Result, SceneError};
 use nemosplat_medium::{form, Medium};
-use nemosplat_splat::{render, Camera, Gaussians, RenderSettings};
+use nemosplat_splat::{
+    project, render_layers, render_projected, Camera, Gaussians, RenderSettings,
+};
 
 /// One frame of the scene.
 #[derive(Clone, Debug)]
@@ -120,32 +122,25 @@ impl Scene4D {
         r
     }
 
-    /// The Gaussians `content` renders, in the rasterizer's layout.
-    pub fn splats(&self, content: Content) -> Result<std::borrow::Cow<'_, Gaussians<f32>>> {
-        let Content::WithDynamicOf(i) = content else {
-            return Ok(std::borrow::Cow::Borrowed(&self.static_splat));
-        };
+    /// Frame `i`'s dynamic set in the rasterizer's layout (`None` when it has none).
+    fn dynamic_splat(&self, i: usize) -> Result<Option<Gaussians<f32>>> {
         let d = self.dynamic.get(i).ok_or_else(|| {
             SceneError::Invalid(format!("no frame {i} ({} frames)", self.dynamic.len()))
         })?;
         if d.is_empty() {
-            return Ok(std::borrow::Cow::Borrowed(&self.static_splat));
+            return Ok(None);
         }
-        if self.static_set.is_empty() {
-            return Ok(std::borrow::Cow::Owned(d.to_splat()));
-        }
-        if d.sh_degree != self.static_set.sh_degree {
+        if !self.static_set.is_empty() && d.sh_degree != self.static_set.sh_degree {
             return Err(SceneError::Invalid(format!(
                 "SH degree {} and {} cannot be merged",
                 self.static_set.sh_degree, d.sh_degree
             )));
         }
-        let mut g = self.static_splat.clone();
-        g.extend(&d.to_splat())?;
-        Ok(std::borrow::Cow::Owned(g))
+        Ok(Some(d.to_splat()))
     }
 
-    /// Renders `content` from `camera`; with water, `medium` is required.
+    /// Renders `content` from `camera`; with water, `medium` is required. The static and the
+    /// dynamic set are rendered as layers of one set (static first), never copied into one.
     pub fn render(
         &self,
         camera: &Camera<f32>,
@@ -153,7 +148,53 @@ impl Scene4D {
         water: Water,
         medium: Option<&Medium>,
     ) -> Result<Rendered> {
-        let r = render(&*self.splats(content)?, camera, &RenderSettings::default())?;
+        let settings = RenderSettings::default();
+        let dynamic = match content {
+            Content::WithDynamicOf(i) => self.dynamic_splat(i)?,
+            Content::StaticOnly => None,
+        };
+        let r = match &dynamic {
+            Some(d) => render_layers(&[&self.static_splat, d], camera, &settings)?,
+            None => render_layers(&[&self.static_splat], camera, &settings)?,
+        };
+        self.finish(r, camera, water, medium)
+    }
+
+    /// Frame `i`'s content (static + its dynamic set, with water when asked) and the static set
+    /// alone (without water), both from `camera`: the same two images as two [`Self::render`]
+    /// calls, with the static set projected once for both.
+    pub fn render_with_static(
+        &self,
+        camera: &Camera<f32>,
+        i: usize,
+        water: Water,
+        medium: Option<&Medium>,
+    ) -> Result<(Rendered, Rendered)> {
+        let settings = RenderSettings::default();
+        let static_proj = project(&self.static_splat, camera, &settings)?;
+        let full = match self.dynamic_splat(i)? {
+            Some(d) => {
+                let mut all = Vec::with_capacity(static_proj.len() + d.len());
+                all.extend_from_slice(&static_proj);
+                all.extend(project(&d, camera, &settings)?);
+                render_projected(all, camera, &settings)?
+            }
+            None => render_projected(static_proj.clone(), camera, &settings)?,
+        };
+        let full = self.finish(full, camera, water, medium)?;
+        let only = render_projected(static_proj, camera, &settings)?;
+        Ok((full, self.finish(only, camera, Water::Without, None)?))
+    }
+
+    /// Depth with the water depth where the render is transparent, and the formation model
+    /// applied when `water`.
+    fn finish(
+        &self,
+        r: nemosplat_splat::Render<f32>,
+        camera: &Camera<f32>,
+        water: Water,
+        medium: Option<&Medium>,
+    ) -> Result<Rendered> {
         let depth: Vec<f32> = r
             .depth_expected
             .iter()

@@ -32,7 +32,10 @@ pub use error::{Result, ShapeError, SplatError};
 pub use gaussians::{num_sh_coeffs, Gaussians};
 pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
 pub use raster::CompositeWeights;
-pub use render::{render, render_backward, Cotangents, Gradients, Render, RenderSettings};
+pub use render::{
+    project, render, render_backward, render_layers, render_projected, Cotangents, Gradients,
+    Render, RenderSettings,
+};
 pub use scalar::{Mat3, Mat4, Real};
 
 /// The Gaussian scene file formats, told apart by extension.

@@ -117,13 +117,56 @@ pub fn render<T: Real>(
     camera: &Camera<T>,
     settings: &RenderSettings<T>,
 ) -> Result<Render<T>> {
-    let t_start = std::time::Instant::now();
+    render_layers(&[gaussians], camera, settings)
+}
+
+/// `gaussians` projected for `camera` (`[N]`, culled ones included), to render once or more
+/// with [`render_projected`]: a scene's static set projected once serves both the render of the
+/// static set and that of the static set with a frame's dynamic set.
+pub fn project<T: Real>(
+    gaussians: &Gaussians<T>,
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+) -> Result<Vec<Projected<T>>> {
     gaussians.validate()?;
     settings.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
+    Ok(project_all(gaussians, &cc))
+}
+
+/// Renders the union of `layers`, the Gaussians of layer 0 first, then those of layer 1, ...:
+/// the same bits as [`render`] of one set holding them in that order (depth ties break by that
+/// index), without building that set (a 1.1 M-Gaussian static set is ~380 MB to copy). The
+/// layers may differ in SH degree.
+pub fn render_layers<T: Real>(
+    layers: &[&Gaussians<T>],
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+) -> Result<Render<T>> {
+    let t_start = std::time::Instant::now();
+    let mut projected = Vec::with_capacity(layers.iter().map(|g| g.len()).sum());
+    for g in layers {
+        projected.extend(project(g, camera, settings)?);
+    }
+    let project_ms = t_start.elapsed().as_secs_f64() * 1e3;
+    let mut r = render_projected(projected, camera, settings)?;
+    // Validation happened inside `project`, counted with it.
+    r.timings.project_ms = project_ms;
+    Ok(r)
+}
+
+/// Renders Gaussians already projected for `camera` by [`project`] with the same `settings`
+/// (concatenated layers render as one set in that order).
+pub fn render_projected<T: Real>(
+    projected: Vec<Projected<T>>,
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+) -> Result<Render<T>> {
+    let t_start = std::time::Instant::now();
+    settings.validate()?;
+    camera.validate()?;
     let t0 = std::time::Instant::now();
-    let projected = project_all(gaussians, &cc);
-    let t1 = std::time::Instant::now();
+    let t1 = t0;
     let (w, h) = (camera.width, camera.height);
     let bins = bin_tiles(&projected, w, h, settings.tile_size);
     let t2 = std::time::Instant::now();

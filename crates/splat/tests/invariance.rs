@@ -138,6 +138,39 @@ fn every_simd_level_gives_the_same_bits() {
 }
 
 #[test]
+fn layers_render_as_their_union() {
+    use nemosplat_splat::{project, render_layers, render_projected};
+    let a = random_scene::<f32>(21, 700, 3);
+    let b = random_scene::<f32>(22, 300, 3);
+    let mut union = a.clone();
+    union.extend(&b).expect("extend");
+    let cam = tilted_camera::<f32>(90, 70);
+    for mode in [RasterizeMode::Classic, RasterizeMode::Antialiased] {
+        let s = settings(mode);
+        let (whole, g_whole) = fwd_bwd(&union, &cam, &s);
+        let layered = render_layers(&[&a, &b], &cam, &s).expect("layers");
+        assert_same_images(&whole, &layered, "render_layers");
+        assert!(
+            whole.depth_median == layered.depth_median,
+            "render_layers: median depth differs"
+        );
+        // The layered forward serves the backward of the union.
+        let c = cots(cam.width * cam.height);
+        let g_layered = render_backward(&union, &cam, &s, &layered, &as_cot(&c)).expect("backward");
+        assert_same_grads(
+            &g_whole,
+            &g_layered,
+            union.len(),
+            "backward of render_layers",
+        );
+        let mut p = project(&a, &cam, &s).expect("project");
+        p.extend(project(&b, &cam, &s).expect("project"));
+        let pre = render_projected(p, &cam, &s).expect("projected");
+        assert_same_images(&whole, &pre, "render_projected");
+    }
+}
+
+#[test]
 fn culled_gaussians_change_nothing() {
     for mode in [RasterizeMode::Classic, RasterizeMode::Antialiased] {
         let g = random_scene::<f32>(12, 500, 2);
