@@ -20,6 +20,10 @@ pub struct BenchModelArgs {
     /// Frames of the batch run.
     #[arg(long, default_value_t = 4)]
     pub batch_frames: usize,
+    /// Batch runs: the first warms up (allocator, caches), the others are timed (median); 1
+    /// times a single cold run (what `full`, at 70 s a batch, can afford).
+    #[arg(long, default_value_t = 3)]
+    pub batch_runs: usize,
     /// Timed streaming steps (after one warm-up step).
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
@@ -36,6 +40,12 @@ pub struct BenchModelArgs {
     /// Print JSON instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Also write, per configuration, `DIR/CONFIG.safetensors` (the random weights under their
+    /// checkpoint keys, `input.images`, the batch outputs `batch.*` and the streamed frames'
+    /// outputs `stream.K.*`) and `DIR/CONFIG.json` (the configuration and these settings): what
+    /// the PyTorch twin (`scripts/bench_pytorch/`) loads and checks itself against.
+    #[arg(long)]
+    pub export: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -89,7 +99,9 @@ fn bench_one(a: &BenchModelArgs, name: &str) -> Result<Row> {
         device: Device::Cpu,
     };
     let t0 = Instant::now();
-    let net = GeometryNet::from_source(&src, &cfg)?;
+    let recording = nemosplat_model::Recording::new(&src);
+    let net = GeometryNet::from_source(&recording, &cfg)?;
+    let weights = recording.tensors.into_inner();
     let params = {
         let rec = nemosplat_model::ShapeRecorder::default();
         GeometryNet::from_source(&rec, &cfg)?;
@@ -105,29 +117,46 @@ fn bench_one(a: &BenchModelArgs, name: &str) -> Result<Row> {
     let (h, w) = input_hw(&cfg);
     let s = a.batch_frames.max(1);
     let images = frames(s, h, w)?;
+    let runs = a.batch_runs.max(1);
+    if runs > 1 {
+        drop(net.forward_batch(&images)?);
+    }
     alloc::reset_peak();
     let base = alloc::current();
-    let t = Instant::now();
-    let out = net.forward_batch(&images)?;
-    let batch_s = t.elapsed().as_secs_f64() / s as f64;
-    drop(out);
+    let mut times = Vec::new();
+    let mut out = None;
+    for _ in 0..runs.saturating_sub(1).max(1) {
+        drop(out.take());
+        let t = Instant::now();
+        out = Some(net.forward_batch(&images)?);
+        times.push(t.elapsed().as_secs_f64() / s as f64);
+    }
+    let batch_s = median(times);
     let batch_peak = alloc::peak().saturating_sub(base);
+    let out = out.ok_or_else(|| anyhow::anyhow!("no batch run"))?;
+    let mut export = Export::new(a.export.is_some(), weights, &images);
+    export.outputs("batch", &out)?;
+    drop(out);
 
     let img = |i: usize| -> Result<Tensor> { Ok(images.get(0)?.narrow(0, i % s, 1)?) };
     let mut st = net.stream(CameraStream::PerIteration, CachePolicy::Unbounded);
-    net.stream_step(&img(0)?, &mut st)?;
+    export.outputs("stream.0", &net.stream_step(&img(0)?, &mut st)?)?;
     let per_frame_cache = st.cache_bytes();
     alloc::reset_peak();
     let base = alloc::current();
     let mut times = Vec::new();
     for i in 0..a.steps.max(1) {
         let t = Instant::now();
-        net.stream_step(&img(i + 1)?, &mut st)?;
+        let out = net.stream_step(&img(i + 1)?, &mut st)?;
         times.push(t.elapsed().as_secs_f64());
+        export.outputs(&format!("stream.{}", i + 1), &out)?;
     }
     let stream_s = median(times);
     let stream_peak = alloc::peak().saturating_sub(base);
     drop(st);
+    if let Some(dir) = &a.export {
+        export.write(dir, &cfg, a)?;
+    }
 
     let mut memory = Vec::new();
     for &n in &a.memory_frames {
@@ -181,6 +210,66 @@ fn bench_one(a: &BenchModelArgs, name: &str) -> Result<Row> {
     })
 }
 
+/// What `--export` writes for one configuration (empty when it is off, so the timed runs
+/// allocate nothing for it).
+struct Export {
+    tensors: std::collections::HashMap<String, Tensor>,
+    on: bool,
+}
+
+impl Export {
+    fn new(
+        on: bool,
+        weights: std::collections::BTreeMap<String, Tensor>,
+        images: &Tensor,
+    ) -> Export {
+        let mut tensors = std::collections::HashMap::new();
+        if on {
+            tensors.extend(weights);
+            tensors.insert("input.images".into(), images.clone());
+        }
+        Export { tensors, on }
+    }
+
+    /// The camera encoding of the last iteration, depth and confidence under `prefix.`.
+    fn outputs(&mut self, prefix: &str, out: &nemosplat_model::GeometryOutput) -> Result<()> {
+        if self.on {
+            for (k, t) in [
+                ("pose_enc", out.pose_enc()?),
+                ("depth", &out.depth),
+                ("depth_conf", &out.depth_conf),
+            ] {
+                self.tensors.insert(format!("{prefix}.{k}"), t.clone());
+            }
+        }
+        Ok(())
+    }
+
+    /// `dir/NAME.safetensors` and `dir/NAME.json`, each through a temporary file and a rename.
+    fn write(&self, dir: &std::path::Path, cfg: &GeometryConfig, a: &BenchModelArgs) -> Result<()> {
+        use anyhow::Context;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let st = dir.join(format!("{}.safetensors", cfg.name));
+        let tmp = dir.join(format!(".{}.safetensors.tmp", cfg.name));
+        candle_core::safetensors::save(&self.tensors, &tmp)
+            .with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &st).with_context(|| format!("cannot write {}", st.display()))?;
+        let json = serde_json::json!({
+            "config": cfg,
+            "batch_frames": a.batch_frames.max(1),
+            "batch_runs": a.batch_runs.max(1),
+            "steps": a.steps.max(1),
+            "camera_stream": "per_iteration",
+        });
+        nemosplat_splat::atomic_write::write_atomic(
+            &dir.join(format!("{}.json", cfg.name)),
+            serde_json::to_string_pretty(&json)?.as_bytes(),
+        )
+        .with_context(|| format!("cannot write {}.json in {}", cfg.name, dir.display()))?;
+        Ok(())
+    }
+}
+
 /// Runs the benchmark and prints the table.
 pub fn run(a: &BenchModelArgs) -> Result<()> {
     let mut rows = Vec::new();
@@ -188,14 +277,21 @@ pub fn run(a: &BenchModelArgs) -> Result<()> {
         rows.push(bench_one(a, c)?);
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        let doc = serde_json::json!({
+            "machine": nemosplat_splat::simd::machine_line(),
+            "threads": rayon::current_num_threads(),
+            "rows": rows,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
     }
     println!("{}", nemosplat_splat::simd::machine_line());
     println!(
-        "geometry estimator, random weights, f32, {} threads; batch of {} frames, median of {} streaming steps",
+        "geometry estimator, random weights, f32, {} threads; batch of {} frames (median of {} runs after {} warm-up), median of {} streaming steps",
         rayon::current_num_threads(),
         a.batch_frames,
+        a.batch_runs.saturating_sub(1).max(1),
+        usize::from(a.batch_runs > 1),
         a.steps
     );
     println!("| config | params | input | batch s/frame | batch peak MiB | stream s/frame | stream peak MiB | cache MiB/frame |");

@@ -165,6 +165,37 @@ impl Source for ShapeRecorder {
     }
 }
 
+/// A source that hands out what `inner` gives and keeps a copy of every tensor by its key, so
+/// the weights a network was built from can be written out (`nemosplat bench model --export`
+/// gives the PyTorch twin of `scripts/bench_pytorch/` the same random weights).
+pub struct Recording<'a> {
+    pub inner: &'a dyn Source,
+    pub tensors: RefCell<BTreeMap<String, Tensor>>,
+}
+
+impl std::fmt::Debug for Recording<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Recording({} tensors)", self.tensors.borrow().len())
+    }
+}
+
+impl<'a> Recording<'a> {
+    pub fn new(inner: &'a dyn Source) -> Self {
+        Recording {
+            inner,
+            tensors: RefCell::new(BTreeMap::new()),
+        }
+    }
+}
+
+impl Source for Recording<'_> {
+    fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        let t = self.inner.get(key, shape)?;
+        self.tensors.borrow_mut().insert(key.to_string(), t.clone());
+        Ok(t)
+    }
+}
+
 /// A key path into a [`Source`].
 #[derive(Clone)]
 pub struct Vb<'a> {

@@ -28,7 +28,7 @@ pub mod resolve;
 pub mod streamvggt;
 pub mod text;
 
-pub use checkpoint::{Checkpoint, Composite, RandomInit, ShapeRecorder, Source, Vb};
+pub use checkpoint::{Checkpoint, Composite, RandomInit, Recording, ShapeRecorder, Source, Vb};
 pub use error::{ModelError, Result};
 pub use streamvggt::aggregator::CachePolicy;
 pub use streamvggt::camera_head::CameraStream;
