@@ -167,6 +167,7 @@ impl<T: Real> CamCtx<T> {
 }
 
 /// Everything the forward computes for one Gaussian that its backward needs again.
+#[derive(Default)]
 struct Fwd<T> {
     qn: [T; 4],
     qnorm: T,
@@ -190,6 +191,29 @@ struct Fwd<T> {
 #[inline(always)]
 fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: bool) -> Fwd<T> {
     let zero = T::zero();
+    let mu = [g.means[3 * i], g.means[3 * i + 1], g.means[3 * i + 2]];
+    let rv = matvec3(&cc.rot, &mu);
+    let mean_c = [
+        rv[0] + cc.trans[0],
+        rv[1] + cc.trans[1],
+        rv[2] + cc.trans[2],
+    ];
+    // Depth culling first: it needs only the centre, and a camera inside a fused scene has
+    // much of it behind (the rest of this function is the bulk of a projection's cost).
+    let z = mean_c[2];
+    if z < cc.near || z > cc.far {
+        let mut f = Fwd {
+            mean_c,
+            ..Fwd::default()
+        };
+        f.proj.depth = z;
+        f.proj.cull = if z < cc.near {
+            CullReason::Near
+        } else {
+            CullReason::Far
+        };
+        return f;
+    }
     let q = [
         g.quats_wxyz[4 * i],
         g.quats_wxyz[4 * i + 1],
@@ -210,13 +234,6 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         }
     }
     let cov3 = matmul3(&m, &transpose3(&m));
-    let mu = [g.means[3 * i], g.means[3 * i + 1], g.means[3 * i + 2]];
-    let rv = matvec3(&cc.rot, &mu);
-    let mean_c = [
-        rv[0] + cc.trans[0],
-        rv[1] + cc.trans[1],
-        rv[2] + cc.trans[2],
-    ];
     let mut f = Fwd {
         qn,
         qnorm,
@@ -236,16 +253,8 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         proj: Projected::default(),
         dir: [zero; 3],
     };
-    let [x, y, z] = mean_c;
+    let [x, y, _] = mean_c;
     f.proj.depth = z;
-    if z < cc.near {
-        f.proj.cull = CullReason::Near;
-        return f;
-    }
-    if z > cc.far {
-        f.proj.cull = CullReason::Far;
-        return f;
-    }
     f.cov_c = matmul3(&matmul3(&cc.rot, &cov3), &transpose3(&cc.rot));
     // The FOV clamp enters only the Jacobian (gsplat `_persp_proj`).
     let (rx, cx_cl) = clamp_flag(x / z, -cc.lim_x_neg, cc.lim_x_pos);

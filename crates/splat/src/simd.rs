@@ -123,15 +123,22 @@ pub(crate) use multiversion;
 /// The CPU's model name (`/proc/cpuinfo`'s first `model name`; "unknown CPU" elsewhere), for
 /// benchmark tables: timings mean nothing without the machine.
 pub fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
+    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+        return "unknown CPU".into();
+    };
+    // Virtual machines often name only the vendor line ("AMD EPYC"): the family and model
+    // numbers tell Zen 3 (25 / 1) from Zen 4 (25 / 17), whose AVX-512 differ.
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let name = field("model name").unwrap_or_else(|| "unknown CPU".into());
+    match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) => format!("{name} (family {f} model {m})"),
+        _ => name,
+    }
 }
 
 /// One line naming the machine for a benchmark table: CPU, SIMD level the kernels run, cores.
