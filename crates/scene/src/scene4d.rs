@@ -11,7 +11,7 @@ use crate::gaussian::GaussianSet;
 use crate::{Result, SceneError};
 use nemosplat_medium::{form, Medium};
 use nemosplat_splat::{
-    project, render_layers, render_projected, Camera, Gaussians, RenderSettings,
+    project, render_layers, render_with_overlay, Camera, Gaussians, RenderSettings,
 };
 
 /// One frame of the scene.
@@ -157,12 +157,13 @@ impl Scene4D {
             Some(d) => render_layers(&[&self.static_splat, d], camera, &settings)?,
             None => render_layers(&[&self.static_splat], camera, &settings)?,
         };
-        self.finish(r, camera, water, medium)
+        self.finish(&r.rgb, &r.alpha, &r.depth_expected, camera, water, medium)
     }
 
     /// Frame `i`'s content (static + its dynamic set, with water when asked) and the static set
     /// alone (without water), both from `camera`: the same two images as two [`Self::render`]
-    /// calls, with the static set projected once for both.
+    /// calls, with the static set projected, binned and composited once; only the tiles the
+    /// dynamic set touches are composited again ([`render_with_overlay`]).
     pub fn render_with_static(
         &self,
         camera: &Camera<f32>,
@@ -172,33 +173,45 @@ impl Scene4D {
     ) -> Result<(Rendered, Rendered)> {
         let settings = RenderSettings::default();
         let static_proj = project(&self.static_splat, camera, &settings)?;
-        let full = match self.dynamic_splat(i)? {
-            Some(d) => {
-                let mut all = Vec::with_capacity(static_proj.len() + d.len());
-                all.extend_from_slice(&static_proj);
-                all.extend(project(&d, camera, &settings)?);
-                render_projected(all, camera, &settings)?
-            }
-            None => render_projected(static_proj.clone(), camera, &settings)?,
+        let dynamic = match self.dynamic_splat(i)? {
+            Some(d) => project(&d, camera, &settings)?,
+            None => Vec::new(),
         };
-        let full = self.finish(full, camera, water, medium)?;
-        let only = render_projected(static_proj, camera, &settings)?;
-        Ok((full, self.finish(only, camera, Water::Without, None)?))
+        let (only, full) = render_with_overlay(static_proj, &dynamic, camera, &settings)?;
+        let full = self.finish(
+            &full.rgb,
+            &full.alpha,
+            &full.depth_expected,
+            camera,
+            water,
+            medium,
+        )?;
+        let only = self.finish(
+            &only.rgb,
+            &only.alpha,
+            &only.depth_expected,
+            camera,
+            Water::Without,
+            None,
+        )?;
+        Ok((full, only))
     }
 
     /// Depth with the water depth where the render is transparent, and the formation model
     /// applied when `water`.
+    /// `rgb: [H, W, 3]`, `alpha` and `depth_expected: [H, W]` of a render.
     fn finish(
         &self,
-        r: nemosplat_splat::Render<f32>,
+        rgb: &[f32],
+        alpha: &[f32],
+        depth_expected: &[f32],
         camera: &Camera<f32>,
         water: Water,
         medium: Option<&Medium>,
     ) -> Result<Rendered> {
-        let depth: Vec<f32> = r
-            .depth_expected
+        let depth: Vec<f32> = depth_expected
             .iter()
-            .zip(&r.alpha)
+            .zip(alpha)
             .map(|(&d, &a)| if a >= 0.5 { d } else { self.water_depth })
             .collect();
         let observed = match water {
@@ -208,17 +221,17 @@ impl Scene4D {
                     SceneError::Invalid("rendering with water needs a medium".into())
                 })?;
                 Some(match self.composite {
-                    Composite::Threshold => form(&r.rgb, &depth, m)?,
-                    Composite::Coverage => form_coverage(&r.rgb, &r.alpha, &r.depth_expected, m)?,
+                    Composite::Threshold => form(rgb, &depth, m)?,
+                    Composite::Coverage => form_coverage(rgb, alpha, depth_expected, m)?,
                 })
             }
         };
         Ok(Rendered {
             width: camera.width,
             height: camera.height,
-            clean: r.rgb,
+            clean: rgb.to_vec(),
             observed,
-            alpha: r.alpha,
+            alpha: alpha.to_vec(),
             depth,
         })
     }

@@ -33,8 +33,8 @@ pub use gaussians::{num_sh_coeffs, Gaussians};
 pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
 pub use raster::CompositeWeights;
 pub use render::{
-    project, render, render_backward, render_layers, render_projected, Cotangents, Gradients,
-    Render, RenderSettings,
+    project, render, render_backward, render_layers, render_projected, render_with_overlay,
+    Cotangents, Gradients, Images, Render, RenderSettings,
 };
 pub use scalar::{Mat3, Mat4, Real};
 

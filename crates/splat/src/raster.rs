@@ -104,6 +104,86 @@ impl<T: Copy> RowLists<T> {
     }
 }
 
+/// gsplat's tile range of a projected splat, `[tx0, tx1, ty0, ty1)`: `[floor((m - r) / ts),
+/// ceil((m + r) / ts))` clamped to the grid.
+#[inline(always)]
+fn tile_range<T: Real>(
+    p: &Projected<T>,
+    tile_size: usize,
+    tiles_x: usize,
+    tiles_y: usize,
+) -> [u32; 4] {
+    let ts = T::c(tile_size as f64);
+    let tile = |v: T, n: usize| -> u32 {
+        let v = v.max(T::zero()).min(T::c(n as f64));
+        v.to_u32().unwrap_or(0)
+    };
+    let rx = T::c(p.radii[0] as f64);
+    let ry = T::c(p.radii[1] as f64);
+    let [mx, my] = p.mean2d;
+    [
+        tile(((mx - rx) / ts).floor(), tiles_x),
+        tile(((mx + rx) / ts).ceil(), tiles_x),
+        tile(((my - ry) / ts).floor(), tiles_y),
+        tile(((my + ry) / ts).ceil(), tiles_y),
+    ]
+}
+
+/// The tiles (`[tiles_y * tiles_x]`, row-major) that the visible splats of `proj` touch.
+pub(crate) fn touched_tiles<T: Real>(
+    proj: &[Projected<T>],
+    width: usize,
+    height: usize,
+    tile_size: usize,
+) -> Vec<bool> {
+    let (tiles_x, tiles_y) = (width.div_ceil(tile_size), height.div_ceil(tile_size));
+    let mut t = vec![false; tiles_x * tiles_y];
+    for p in proj.iter().filter(|p| p.visible()) {
+        let r = tile_range(p, tile_size, tiles_x, tiles_y);
+        for ty in r[2]..r[3] {
+            for tx in r[0]..r[1] {
+                t[ty as usize * tiles_x + tx as usize] = true;
+            }
+        }
+    }
+    t
+}
+
+/// The visible splats of `proj` whose tile range meets a tile marked in `tiles` (from
+/// [`touched_tiles`]), in their order: binned, they give exactly the lists of those tiles.
+pub(crate) fn meeting_tiles<T: Real>(
+    proj: &[Projected<T>],
+    tiles: &[bool],
+    width: usize,
+    height: usize,
+    tile_size: usize,
+) -> Vec<Projected<T>> {
+    let (tiles_x, tiles_y) = (width.div_ceil(tile_size), height.div_ceil(tile_size));
+    // Summed-area table of the marked tiles: a rectangle query per splat in O(1).
+    let iw = tiles_x + 1;
+    let mut sat = vec![0u32; iw * (tiles_y + 1)];
+    for ty in 0..tiles_y {
+        let mut row = 0u32;
+        for tx in 0..tiles_x {
+            row += u32::from(tiles[ty * tiles_x + tx]);
+            sat[(ty + 1) * iw + tx + 1] = sat[ty * iw + tx + 1] + row;
+        }
+    }
+    proj.par_iter()
+        .with_min_len(4096)
+        .filter(|p| {
+            if !p.visible() {
+                return false;
+            }
+            let [x0, x1, y0, y1] = tile_range(p, tile_size, tiles_x, tiles_y).map(|v| v as usize);
+            x0 < x1
+                && y0 < y1
+                && sat[y1 * iw + x1] + sat[y0 * iw + x0] > sat[y0 * iw + x1] + sat[y1 * iw + x0]
+        })
+        .copied()
+        .collect()
+}
+
 /// Packs the visible Gaussians and bins them into tiles.
 pub(crate) fn bin_tiles<T: Real>(
     proj: &[Projected<T>],
@@ -120,11 +200,6 @@ pub(crate) fn bin_tiles<T: Real>(
         .map(|(i, _)| i as u32)
         .collect();
     let thr = T::c(ALPHA_THRESHOLD);
-    let ts = T::c(tile_size as f64);
-    let tile = |v: T, n: usize| -> u32 {
-        let v = v.max(T::zero()).min(T::c(n as f64));
-        v.to_u32().unwrap_or(0)
-    };
     // Packed splats (in Gaussian order) and their tile rectangles [tx0, tx1) x [ty0, ty1).
     let (splats, rects): (Vec<Splat2d<T>>, Vec<[u32; 4]>) = gauss_of
         .par_iter()
@@ -143,13 +218,7 @@ pub(crate) fn bin_tiles<T: Real>(
             let x1 = clampi((mx + rx + T::c(0.5)).floor(), -1, width as i32 - 1);
             let y0 = clampi((my - ry - T::c(1.5)).ceil(), 0, height as i32 - 1);
             let y1 = clampi((my + ry + T::c(0.5)).floor(), -1, height as i32 - 1);
-            // gsplat's tile range: [floor((m - r)/ts), ceil((m + r)/ts)) clamped to the grid.
-            let rect = [
-                tile(((mx - rx) / ts).floor(), tiles_x),
-                tile(((mx + rx) / ts).ceil(), tiles_x),
-                tile(((my - ry) / ts).floor(), tiles_y),
-                tile(((my + ry) / ts).ceil(), tiles_y),
-            ];
+            let rect = tile_range(p, tile_size, tiles_x, tiles_y);
             let s = Splat2d {
                 mx,
                 my,
@@ -586,15 +655,28 @@ pub(crate) fn rasterize_forward<T: Real>(
     height: usize,
 ) -> RasterOut<T> {
     let n = width * height;
-    let ts = bins.tile_size;
-    let bpr = ts.div_ceil(LANES);
-    let mut res = RasterOut {
+    let res = RasterOut {
         color: vec![[T::zero(); 4]; n],
         t_final: vec![T::one(); n],
         median: vec![T::zero(); n],
         n_contrib: vec![0; n],
         last: vec![0; n],
     };
+    rasterize_tiles(bins, width, height, res, None)
+}
+
+/// [`rasterize_forward`] of the tiles marked in `only` (all when `None`), the other pixels kept
+/// from `res`.
+pub(crate) fn rasterize_tiles<T: Real>(
+    bins: &TileBins<T>,
+    width: usize,
+    height: usize,
+    mut res: RasterOut<T>,
+    only: Option<&[bool]>,
+) -> RasterOut<T> {
+    let ts = bins.tile_size;
+    let bpr = ts.div_ceil(LANES);
+    let wanted = |t: usize| only.is_none_or(|m| m[t]);
     let band = ts * width;
     res.color
         .par_chunks_mut(band)
@@ -606,8 +688,12 @@ pub(crate) fn rasterize_forward<T: Real>(
         .for_each_init(
             RowLists::new,
             |lists, (ty, ((((color, t_final), median), n_contrib), last))| {
+                let row = ty * bins.tiles_x;
+                if !(0..bins.tiles_x).any(|tx| wanted(row + tx)) {
+                    return;
+                }
                 lists.build(bins, ty);
-                for tx in 0..bins.tiles_x {
+                for tx in (0..bins.tiles_x).filter(|&tx| wanted(row + tx)) {
                     let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
                     let seg = &lists.splats[tx];
                     let blocks = forward_tile_dispatch(seg, rect, bpr);

@@ -8,7 +8,10 @@ use crate::project::{
     backward_one, project_all, viewmat_grad, xi_left_from_viewmat_grad, CamCtx, CamGrad,
     ParamGradOut, Projected, RasterizeMode, ScreenGrad,
 };
-use crate::raster::{bin_tiles, rasterize_backward, rasterize_forward, RasterOut, TileBins};
+use crate::raster::{
+    bin_tiles, meeting_tiles, rasterize_backward, rasterize_forward, rasterize_tiles,
+    touched_tiles, RasterOut, TileBins,
+};
 use crate::scalar::{Mat4, Real};
 use rayon::prelude::*;
 
@@ -172,30 +175,15 @@ pub fn render_projected<T: Real>(
     let t2 = std::time::Instant::now();
     let raster = rasterize_forward(&bins, w, h);
     let t3 = std::time::Instant::now();
-    let n = w * h;
-    let mut rgb = vec![T::zero(); 3 * n];
-    let mut alpha = vec![T::zero(); n];
-    let mut depth = vec![T::zero(); n];
-    let mut depth_expected = vec![T::zero(); n];
-    let bg = settings.background;
-    rgb.par_chunks_mut(3)
-        .zip(alpha.par_iter_mut())
-        .zip(depth.par_iter_mut())
-        .zip(depth_expected.par_iter_mut())
-        .enumerate()
-        .with_min_len(4096)
-        .for_each(|(p, (((c, a), d), e))| {
-            let acc = raster.color[p];
-            let tf = raster.t_final[p];
-            for k in 0..3 {
-                c[k] = acc[k] + tf * bg[k];
-            }
-            *a = T::one() - tf;
-            *d = acc[3];
-            *e = acc[3] / (*a).max(T::c(1e-10));
-        });
-    let n_contrib = raster.n_contrib.clone();
-    let depth_median = raster.median.clone();
+    let Images {
+        rgb,
+        alpha,
+        depth,
+        depth_expected,
+        depth_median,
+        n_contrib,
+        ..
+    } = Images::compose(&raster, settings.background, w, h);
     let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
     let timings = RenderTimings {
         validate_ms: ms(t_start, t0),
@@ -218,6 +206,87 @@ pub fn render_projected<T: Real>(
         bins,
         raster,
     })
+}
+
+/// The images of a render without what its backward pass needs (see [`render_with_overlay`]).
+#[derive(Clone, Debug)]
+pub struct Images<T> {
+    pub width: usize,
+    pub height: usize,
+    /// `[H, W, 3]`, as [`Render::rgb`].
+    pub rgb: Vec<T>,
+    /// `[H, W]`, as [`Render::alpha`].
+    pub alpha: Vec<T>,
+    /// `[H, W]`, as [`Render::depth`].
+    pub depth: Vec<T>,
+    /// `[H, W]`, as [`Render::depth_expected`].
+    pub depth_expected: Vec<T>,
+    /// `[H, W]`, as [`Render::depth_median`].
+    pub depth_median: Vec<T>,
+    /// `[H, W]`, as [`Render::n_contrib`].
+    pub n_contrib: Vec<u32>,
+}
+
+impl<T: Real> Images<T> {
+    /// The background added with weight `T_final`, alpha, and the depths, from the kernels'
+    /// per-pixel sums.
+    fn compose(raster: &RasterOut<T>, bg: [T; 3], w: usize, h: usize) -> Images<T> {
+        let n = w * h;
+        let mut rgb = vec![T::zero(); 3 * n];
+        let mut alpha = vec![T::zero(); n];
+        let mut depth = vec![T::zero(); n];
+        let mut depth_expected = vec![T::zero(); n];
+        rgb.par_chunks_mut(3)
+            .zip(alpha.par_iter_mut())
+            .zip(depth.par_iter_mut())
+            .zip(depth_expected.par_iter_mut())
+            .enumerate()
+            .with_min_len(4096)
+            .for_each(|(p, (((c, a), d), e))| {
+                let acc = raster.color[p];
+                let tf = raster.t_final[p];
+                for k in 0..3 {
+                    c[k] = acc[k] + tf * bg[k];
+                }
+                *a = T::one() - tf;
+                *d = acc[3];
+                *e = acc[3] / (*a).max(T::c(1e-10));
+            });
+        Images {
+            width: w,
+            height: h,
+            rgb,
+            alpha,
+            depth,
+            depth_expected,
+            depth_median: raster.median.clone(),
+            n_contrib: raster.n_contrib.clone(),
+        }
+    }
+}
+
+/// Renders `base` (projected by [`project`]) and the images of `base` followed by `extra` (the
+/// union in that index order), the same bits as [`render_projected`] of the concatenation: a
+/// tile that no visible splat of `extra` touches has the same list in both, so only the tiles
+/// `extra` touches are binned and composited again, with the splats that meet them. A scene's
+/// static set and one frame's small dynamic set re-rasterize a fraction of the frame.
+pub fn render_with_overlay<T: Real>(
+    base: Vec<Projected<T>>,
+    extra: &[Projected<T>],
+    camera: &Camera<T>,
+    settings: &RenderSettings<T>,
+) -> Result<(Render<T>, Images<T>)> {
+    settings.validate()?;
+    camera.validate()?;
+    let (w, h, ts) = (camera.width, camera.height, settings.tile_size);
+    let dirty = touched_tiles(extra, w, h, ts);
+    let mut subset = meeting_tiles(&base, &dirty, w, h, ts);
+    subset.extend(extra.iter().filter(|p| p.visible()));
+    let base = render_projected(base, camera, settings)?;
+    let bins = bin_tiles(&subset, w, h, ts);
+    let raster = rasterize_tiles(&bins, w, h, base.raster.clone(), Some(&dirty));
+    let union = Images::compose(&raster, settings.background, w, h);
+    Ok((base, union))
 }
 
 impl<T: Real> Render<T> {

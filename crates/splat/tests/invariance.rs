@@ -171,6 +171,57 @@ fn layers_render_as_their_union() {
 }
 
 #[test]
+fn overlay_renders_as_the_union() {
+    use nemosplat_splat::{project, render_layers, render_with_overlay};
+    let base = random_scene::<f32>(31, 1500, 3);
+    // A small cluster (a few tiles), a set spread over the frame, one culled set, none.
+    let mut cluster = random_scene::<f32>(32, 40, 3);
+    for m in cluster.means.chunks_exact_mut(3) {
+        m[0] = 0.3 + 0.05 * m[0];
+        m[1] = -0.2 + 0.05 * m[1];
+        m[2] = 3.0 + 0.1 * m[2];
+    }
+    let extras = [
+        cluster,
+        random_scene::<f32>(33, 300, 3),
+        culled_extras(3),
+        Gaussians::empty(3),
+    ];
+    let cam = tilted_camera::<f32>(120, 90);
+    for mode in [RasterizeMode::Classic, RasterizeMode::Antialiased] {
+        let s = settings(mode);
+        for (k, extra) in extras.iter().enumerate() {
+            let whole = render_layers(&[&base, extra], &cam, &s).expect("layers");
+            let (b, union) = render_with_overlay(
+                project(&base, &cam, &s).expect("project"),
+                &project(extra, &cam, &s).expect("project"),
+                &cam,
+                &s,
+            )
+            .expect("overlay");
+            let alone = render(&base, &cam, &s).expect("render");
+            assert_same_images(&alone, &b, &format!("overlay base, extra {k}"));
+            let what = format!("overlay union, extra {k}, {mode:?}");
+            assert!(whole.rgb == union.rgb, "{what}: rgb differs");
+            assert!(whole.alpha == union.alpha, "{what}: alpha differs");
+            assert!(whole.depth == union.depth, "{what}: depth differs");
+            assert!(
+                whole.depth_expected == union.depth_expected,
+                "{what}: expected depth differs"
+            );
+            assert!(
+                whole.depth_median == union.depth_median,
+                "{what}: median depth differs"
+            );
+            assert!(
+                whole.n_contrib == union.n_contrib,
+                "{what}: n_contrib differs"
+            );
+        }
+    }
+}
+
+#[test]
 fn culled_gaussians_change_nothing() {
     for mode in [RasterizeMode::Classic, RasterizeMode::Antialiased] {
         let g = random_scene::<f32>(12, 500, 2);
