@@ -7,6 +7,9 @@
 #
 #   scripts/bench_vs_pytorch.sh [CONFIGS=tiny,small] [ROUNDS=3]
 #
+# NEMOSPLAT_BENCH_ARGS adds arguments to `nemosplat bench model` (the twin reads the settings
+# back from the export), e.g. for `full`: "--batch-frames 2 --batch-runs 1 --steps 2".
+#
 # PyTorch comes from PyPI (torch 2.15.0, the version the fixtures were made with) into a venv
 # under ~/.cache/nemosplat/torch-venv; `full` needs ~15 GiB (its 4.3 GiB of weights are
 # written to safetensors once per round), so it is not in the default list.
@@ -27,7 +30,9 @@ work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 export RAYON_NUM_THREADS=$threads
 for r in $(seq 1 "$rounds"); do
-    "$bin" bench model --configs "$configs" --max-stream-s 0 --json --export "$work/w" > "$work/ours.$r.json"
+    # shellcheck disable=SC2086 # the extra arguments are words
+    "$bin" bench model --configs "$configs" --max-stream-s 0 --json --export "$work/w" \
+        ${NEMOSPLAT_BENCH_ARGS:-} > "$work/ours.$r.json"
     extra=()
     if [ "$r" = 1 ] && [ -f "$fixture" ] && [[ ",$configs," == *",tiny,"* ]]; then
         extra=(--fixture "$fixture")
