@@ -9,20 +9,9 @@ use crate::gaussians::Gaussians;
 use crate::project::{project_all, CamCtx, ScreenGrad};
 use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
 use crate::render::{
-    fold_cotangents, params_backward, Cotangents, Gradients, Render, RenderSettings,
+    fold_cotangents, params_backward, Cotangents, Gradients, Images, Render, RenderSettings,
 };
 use crate::scalar::Real;
-
-/// Forward images of the reference renderer (same layout as [`Render`]).
-#[derive(Clone, Debug)]
-pub struct ReferenceImages<T> {
-    pub rgb: Vec<T>,
-    pub alpha: Vec<T>,
-    pub depth: Vec<T>,
-    pub depth_expected: Vec<T>,
-    pub depth_median: Vec<T>,
-    pub n_contrib: Vec<u32>,
-}
 
 struct Contrib<T> {
     gi: usize,
@@ -96,13 +85,15 @@ pub fn render_reference<T: Real>(
     gaussians: &Gaussians<T>,
     camera: &Camera<T>,
     settings: &RenderSettings<T>,
-) -> Result<ReferenceImages<T>> {
+) -> Result<Images<T>> {
     gaussians.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
     let proj = project_all(gaussians, &cc);
     let order = sorted_visible(&proj);
     let n = camera.width * camera.height;
-    let mut out = ReferenceImages {
+    let mut out = Images {
+        width: camera.width,
+        height: camera.height,
         rgb: vec![T::zero(); 3 * n],
         alpha: vec![T::zero(); n],
         depth: vec![T::zero(); n],

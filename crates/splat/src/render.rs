@@ -72,31 +72,24 @@ pub struct RenderTimings {
     pub compose_ms: f64,
 }
 
-/// Result of [`render`]: images `[H, W]` row-major plus what the backward pass needs.
+/// Result of [`render`]: its [`Images`] (read through `Deref`: `r.rgb`) plus what the backward
+/// pass needs.
 #[derive(Clone, Debug)]
 pub struct Render<T: Real> {
-    pub width: usize,
-    pub height: usize,
-    /// `[H, W, 3]`: sum_i c_i alpha_i T_i + T_final * background.
-    pub rgb: Vec<T>,
-    /// `[H, W]`: 1 - T_final.
-    pub alpha: Vec<T>,
-    /// `[H, W]`: sum_i z_i alpha_i T_i (accumulated camera z, background 0).
-    pub depth: Vec<T>,
-    /// `[H, W]`: depth / max(alpha, 1e-10).
-    pub depth_expected: Vec<T>,
-    /// `[H, W]`: median depth, the camera z of the Gaussian at which the transmittance first
-    /// reaches 0.5 (0 where the alpha stays below one half). Unlike the expected depth it never
-    /// lies between two surfaces at a silhouette. Forward only: no gradient flows through it.
-    pub depth_median: Vec<T>,
-    /// `[H, W]`: number of Gaussians composited at each pixel.
-    pub n_contrib: Vec<u32>,
+    pub images: Images<T>,
     /// `[N]`: per-Gaussian projection results.
     pub projected: Vec<Projected<T>>,
     /// Wall time of each phase.
     pub timings: RenderTimings,
     pub(crate) bins: TileBins<T>,
     pub(crate) raster: RasterOut<T>,
+}
+
+impl<T: Real> std::ops::Deref for Render<T> {
+    type Target = Images<T>;
+    fn deref(&self) -> &Images<T> {
+        &self.images
+    }
 }
 
 impl<T: Real> Render<T> {
@@ -175,15 +168,7 @@ pub fn render_projected<T: Real>(
     let t2 = std::time::Instant::now();
     let raster = rasterize_forward(&bins, w, h);
     let t3 = std::time::Instant::now();
-    let Images {
-        rgb,
-        alpha,
-        depth,
-        depth_expected,
-        depth_median,
-        n_contrib,
-        ..
-    } = Images::compose(&raster, settings.background, w, h);
+    let images = Images::compose(&raster, settings.background, w, h);
     let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
     let timings = RenderTimings {
         validate_ms: ms(t_start, t0),
@@ -193,37 +178,32 @@ pub fn render_projected<T: Real>(
         compose_ms: ms(t3, std::time::Instant::now()),
     };
     Ok(Render {
-        timings,
-        width: w,
-        height: h,
-        rgb,
-        alpha,
-        depth,
-        depth_expected,
-        depth_median,
-        n_contrib,
+        images,
         projected,
+        timings,
         bins,
         raster,
     })
 }
 
-/// The images of a render without what its backward pass needs (see [`render_with_overlay`]).
+/// The images of a render, `[H, W]` row-major ([`render_with_overlay`] returns them alone).
 #[derive(Clone, Debug)]
 pub struct Images<T> {
     pub width: usize,
     pub height: usize,
-    /// `[H, W, 3]`, as [`Render::rgb`].
+    /// `[H, W, 3]`: sum_i c_i alpha_i T_i + T_final * background.
     pub rgb: Vec<T>,
-    /// `[H, W]`, as [`Render::alpha`].
+    /// `[H, W]`: 1 - T_final.
     pub alpha: Vec<T>,
-    /// `[H, W]`, as [`Render::depth`].
+    /// `[H, W]`: sum_i z_i alpha_i T_i (accumulated camera z, background 0).
     pub depth: Vec<T>,
-    /// `[H, W]`, as [`Render::depth_expected`].
+    /// `[H, W]`: depth / max(alpha, 1e-10).
     pub depth_expected: Vec<T>,
-    /// `[H, W]`, as [`Render::depth_median`].
+    /// `[H, W]`: median depth, the camera z of the Gaussian at which the transmittance first
+    /// reaches 0.5 (0 where the alpha stays below one half). Unlike the expected depth it never
+    /// lies between two surfaces at a silhouette. Forward only: no gradient flows through it.
     pub depth_median: Vec<T>,
-    /// `[H, W]`, as [`Render::n_contrib`].
+    /// `[H, W]`: number of Gaussians composited at each pixel.
     pub n_contrib: Vec<u32>,
 }
 

@@ -235,12 +235,8 @@ mod tests {
                 "shape of case {n} {ci} {co} {h} {w} {k} {p}"
             );
             let d = (got - &want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
+                .and_then(|t| t.abs())
+                .and_then(|t| t.max_all())
                 .unwrap()
                 .to_scalar::<f32>()
                 .unwrap();
