@@ -135,14 +135,32 @@ fn reconstruct_killed_leaves_the_previous_output_or_nothing() {
     };
     // How long a whole run takes here: the kills below come at fractions of it, so that they
     // land in the network, in the scene and in the writing.
-    let t0 = Instant::now();
-    ok(&args(&tmp.path().join("timing"), false));
-    let whole = t0.elapsed();
+    // The shorter of two runs: the first one also pays for cold caches, and a kill timed from
+    // it can come after a warm run has finished.
+    let whole = (0..2)
+        .map(|k| {
+            let t0 = Instant::now();
+            ok(&args(&tmp.path().join(format!("timing{k}")), false));
+            t0.elapsed()
+        })
+        .min()
+        .unwrap();
 
-    // No output yet: killed mid-way, nothing is at the destination.
-    let mut child = spawn(&args(&out, false));
-    std::thread::sleep(whole.mul_f64(0.6));
-    assert!(kill9(&mut child), "reconstruct ended before the kill");
+    // No output yet: killed mid-way, nothing is at the destination. A run that this loaded
+    // machine finished before the kill is removed and the kill tried earlier.
+    let mut killed = false;
+    for f in [0.6, 0.3, 0.15] {
+        let mut child = spawn(&args(&out, false));
+        std::thread::sleep(whole.mul_f64(f));
+        if kill9(&mut child) {
+            killed = true;
+            break;
+        }
+        if out.exists() {
+            std::fs::remove_dir_all(&out).unwrap();
+        }
+    }
+    assert!(killed, "reconstruct ended before every kill");
     assert!(
         !out.exists(),
         "a killed first run left {} behind",
