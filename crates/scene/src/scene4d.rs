@@ -11,7 +11,7 @@ use crate::gaussian::GaussianSet;
 use crate::{Result, SceneError};
 use nemosplat_medium::{form, Medium};
 use nemosplat_splat::{
-    project, render_layers, render_with_overlay, Camera, Gaussians, RenderSettings,
+    project, render_layers, render_with_overlay, Camera, Gaussians, Images, RenderSettings,
 };
 
 /// One frame of the scene.
@@ -157,7 +157,7 @@ impl Scene4D {
             Some(d) => render_layers(&[&self.static_splat, d], camera, &settings)?,
             None => render_layers(&[&self.static_splat], camera, &settings)?,
         };
-        self.finish(&r.rgb, &r.alpha, &r.depth_expected, camera, water, medium)
+        self.finish(r.images, water, medium)
     }
 
     /// Frame `i`'s content (static + its dynamic set, with water when asked) and the static set
@@ -178,40 +178,18 @@ impl Scene4D {
             None => Vec::new(),
         };
         let (only, full) = render_with_overlay(static_proj, &dynamic, camera, &settings)?;
-        let full = self.finish(
-            &full.rgb,
-            &full.alpha,
-            &full.depth_expected,
-            camera,
-            water,
-            medium,
-        )?;
-        let only = self.finish(
-            &only.rgb,
-            &only.alpha,
-            &only.depth_expected,
-            camera,
-            Water::Without,
-            None,
-        )?;
+        let full = self.finish(full, water, medium)?;
+        let only = self.finish(only.images, Water::Without, None)?;
         Ok((full, only))
     }
 
-    /// Depth with the water depth where the render is transparent, and the formation model
-    /// applied when `water`.
-    /// `rgb: [H, W, 3]`, `alpha` and `depth_expected: [H, W]` of a render.
-    fn finish(
-        &self,
-        rgb: &[f32],
-        alpha: &[f32],
-        depth_expected: &[f32],
-        camera: &Camera<f32>,
-        water: Water,
-        medium: Option<&Medium>,
-    ) -> Result<Rendered> {
-        let depth: Vec<f32> = depth_expected
+    /// The render's images as a [`Rendered`]: depth with the water depth where the render is
+    /// transparent, and the formation model applied when `water`.
+    fn finish(&self, im: Images<f32>, water: Water, medium: Option<&Medium>) -> Result<Rendered> {
+        let depth: Vec<f32> = im
+            .depth_expected
             .iter()
-            .zip(alpha)
+            .zip(&im.alpha)
             .map(|(&d, &a)| if a >= 0.5 { d } else { self.water_depth })
             .collect();
         let observed = match water {
@@ -221,17 +199,19 @@ impl Scene4D {
                     SceneError::Invalid("rendering with water needs a medium".into())
                 })?;
                 Some(match self.composite {
-                    Composite::Threshold => form(rgb, &depth, m)?,
-                    Composite::Coverage => form_coverage(rgb, alpha, depth_expected, m)?,
+                    Composite::Threshold => form(&im.rgb, &depth, m)?,
+                    Composite::Coverage => {
+                        form_coverage(&im.rgb, &im.alpha, &im.depth_expected, m)?
+                    }
                 })
             }
         };
         Ok(Rendered {
-            width: camera.width,
-            height: camera.height,
-            clean: rgb.to_vec(),
+            width: im.width,
+            height: im.height,
+            clean: im.rgb,
             observed,
-            alpha: alpha.to_vec(),
+            alpha: im.alpha,
             depth,
         })
     }

@@ -106,15 +106,17 @@ pub fn conv2d_shifted(
     // Zero tail so that every panel row reads BLOCK values without a bound of its own.
     let tail = (kh - 1) * wp + kw + BLOCK;
     let mut out = vec![0f32; n * co * oh * ow];
+    // Reused across the batch: each image overwrites the interior of `xpad` (its borders and
+    // tail stay zero) and every value of `acc` (gemm does not read it).
+    let mut xpad = vec![0f32; ci * plane + tail];
+    let mut acc = vec![0f32; blocks * co * BLOCK];
     for b in 0..n {
-        let mut xpad = vec![0f32; ci * plane + tail];
         for i in 0..ci {
             for y in 0..h {
                 let src = &xv[((b * ci + i) * h + y) * wd..][..wd];
                 xpad[i * plane + (y + padding) * wp + padding..][..wd].copy_from_slice(src);
             }
         }
-        let mut acc = vec![0f32; blocks * co * BLOCK];
         {
             use rayon::prelude::*;
             acc.par_chunks_mut(co * BLOCK).enumerate().for_each_init(
