@@ -10,7 +10,7 @@ use nemosplat_pipeline::oracle::{self, OracleConfig};
 use nemosplat_pipeline::outputs;
 use nemosplat_pipeline::refine::MaskRefine;
 use nemosplat_pipeline::refinement::{
-    self, CameraRefine, Holdout, MediumRefine, PoseTracking, RefineConfig, SplitUpdate,
+    self, CameraRefine, Holdout, MediumInit, MediumRefine, PoseTracking, RefineConfig, SplitUpdate,
 };
 use std::path::PathBuf;
 
@@ -69,6 +69,11 @@ pub struct ReconstructArgs {
     /// Static fusion voxel size (depth units) in oracle mode.
     #[arg(long, default_value_t = 0.01)]
     pub voxel_size: f32,
+    /// Static fusion voxel edge as a fraction of the first frame's median depth, with the
+    /// network [default: 0.004, about a pixel at the median depth of a 320-pixel frame]. Larger
+    /// voxels fuse more of the frames' per-pixel Gaussians: a smaller scene, faster renders.
+    #[arg(long)]
+    pub voxel_rel: Option<f32>,
     /// Static Gaussians' minimum size as a fraction of the voxel, in oracle mode.
     #[arg(long, default_value_t = 0.25)]
     pub voxel_sigma: f32,
@@ -266,10 +271,11 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         mask_refine_radius: a.mask_refine_radius,
         mask_refine_eps: a.mask_refine_eps,
         holdout_every: a.refinement.holdout_every,
+        voxel_rel: a.voxel_rel.unwrap_or(NetworkConfig::default().voxel_rel),
         ..NetworkConfig::default()
     };
     ncfg.check()
-        .context("--mask-refine-radius / --mask-refine-eps / --holdout-every")?;
+        .context("--voxel-rel / --mask-refine-radius / --mask-refine-eps / --holdout-every")?;
     let rcfg = refine_config(&a.refinement)?;
     rcfg.check()?;
     nemosplat_scene::partition::check_tau(ncfg.tau).with_context(|| match a.tau {
@@ -370,6 +376,12 @@ pub struct RefineFlags {
     /// --refine-camera off].
     #[arg(long, value_enum)]
     pub refine_track: Option<PoseTracking>,
+    /// Where the refined medium starts: `veiling-light` (B_inf from the recorded open water,
+    /// the betas the network's), `estimated` (also backscatter from the darkest pixels and
+    /// attenuation from the signal's fall with depth) or the `network`'s maps [default:
+    /// veiling-light].
+    #[arg(long, value_enum)]
+    pub refine_medium_init: Option<MediumInit>,
 }
 
 /// An ablation switch.
@@ -414,6 +426,9 @@ pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
     }
     if let Some(t) = a.refine_track {
         c.track = t;
+    }
+    if let Some(m) = a.refine_medium_init {
+        c.medium_init = m;
     }
     if let Some(t) = a.refine_split {
         c.split = if on(t) {

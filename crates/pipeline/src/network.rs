@@ -84,6 +84,12 @@ pub enum Partition {
 impl NetworkConfig {
     /// Checks the constants a run cannot recover from once frames are flowing.
     pub fn check(&self) -> Result<()> {
+        let v = self.voxel_rel;
+        if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+            return Err(PipelineError::Invalid(format!(
+                "voxel_rel = {v} must be in (0, 1] (a fraction of the median depth)"
+            )));
+        }
         let r = self.mask_refine_radius;
         if !(r.is_finite() && r > 0.0 && r <= 1.0) {
             return Err(PipelineError::Invalid(format!(

@@ -22,6 +22,7 @@ pub mod adam;
 pub mod budget;
 pub mod direct;
 pub mod medium_field;
+pub mod medium_init;
 pub mod objective;
 pub mod track;
 
@@ -57,6 +58,28 @@ pub enum MediumRefine {
     Physical,
     /// Plain 3DGS on the hazy frames: no medium, the Gaussians hold the water (ablation).
     Off,
+}
+
+/// Where the refined medium starts.
+///
+/// The default, measured on boulder_201, coral_201 and deepsea_201 (`docs/BENCHMARKS.md`,
+/// 2026-12-21): with `B_inf` from the open water the refined water mask holds 84-87 % of the
+/// open water (0.1-84 % from the network's start), the novel views gain 0.01-0.13 dB and LPIPS
+/// falls on all three; the full estimate restores better before the refinement (15.0-21.2 dB
+/// against the network medium's 13.3-16.7) but 2-3 dB worse after it, so its betas are not the
+/// default.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum MediumInit {
+    /// `B_inf` estimated from the open water ([`medium_init`], step 1), the betas the network's.
+    #[default]
+    VeilingLight,
+    /// `B_inf` and both betas estimated from the fitted frames and the depth the scene follows
+    /// ([`medium_init`]).
+    Estimated,
+    /// The network's medium maps (their per-frame means).
+    Network,
 }
 
 /// Whether the static / dynamic split is revised from multi-view consistency.
@@ -144,6 +167,7 @@ pub struct RefineConfig {
     pub water_alpha: f32,
     pub camera: CameraRefine,
     pub medium: MediumRefine,
+    pub medium_init: MediumInit,
     pub split: SplitUpdate,
     /// Pose steps for each held-out frame.
     pub holdout_pose_steps: usize,
@@ -180,6 +204,7 @@ impl Default for RefineConfig {
             water_alpha: 0.5,
             camera: CameraRefine::PosesAndFocal,
             medium: MediumRefine::Physical,
+            medium_init: MediumInit::VeilingLight,
             split: SplitUpdate::Off,
             holdout_pose_steps: 60,
             track: PoseTracking::Off,
@@ -835,6 +860,48 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
     })
 }
 
+/// The medium's start estimated from the fitted frames ([`medium_init`]): every frame's
+/// globals set, the residual grids zeroed; a held-out frame takes its nearest fitted frame's
+/// `B_inf`. Keeps the network's medium when the frames give no estimate.
+fn initialise_medium(pp: &mut Prepared, fitted: &[usize], mode: MediumInit) {
+    let views: Vec<medium_init::FrameView<'_>> = fitted
+        .iter()
+        .map(|&i| medium_init::FrameView {
+            rgb: &pp.frames[i].target[0],
+            depth: &pp.frames[i].prior[0],
+        })
+        .collect();
+    let net_b: Vec<[f32; 3]> = fitted.iter().map(|&i| pp.params.medium.b_inf(i)).collect();
+    let Some(est) = medium_init::estimate(&views, &net_b) else {
+        tracing::warn!("too few surface pixels to estimate the medium: the network's stays");
+        return;
+    };
+    tracing::info!(beta_d = ?est.beta_d, beta_b = ?est.beta_b, "estimated medium");
+    let m = &mut pp.params.medium;
+    for (k, &i) in fitted.iter().enumerate() {
+        if let Some(b) = est.b_inf[k] {
+            m.b_inf[3 * i..3 * i + 3].copy_from_slice(&b);
+        }
+    }
+    for i in 0..pp.frames.len() {
+        let near = nearest_fitted(fitted, i);
+        if near != i {
+            let b = m.b_inf(near);
+            m.b_inf[3 * i..3 * i + 3].copy_from_slice(&b);
+        }
+        if mode == MediumInit::Estimated {
+            for c in 0..3 {
+                m.log_beta_d[3 * i + c] = est.beta_d[c].ln();
+                m.log_beta_b[3 * i + c] = est.beta_b[c].ln();
+            }
+        }
+    }
+    if mode == MediumInit::Estimated {
+        m.res_d.fill(0.0);
+        m.res_b.fill(0.0);
+    }
+}
+
 /// Colour of a Gaussian's SH DC term (view-independent part), `[3]`.
 fn dc_colour(g: &Gaussians<f32>, i: usize) -> [f32; 3] {
     let k3 = 3 * g.num_coeffs();
@@ -1386,6 +1453,9 @@ pub fn refine(
         track::track(&mut pp, &fitted, cfg.track_steps, cfg)?;
     }
     let t_track = tt.elapsed().as_secs_f64();
+    if cfg.medium == MediumRefine::Physical && cfg.medium_init != MediumInit::Network {
+        initialise_medium(&mut pp, &fitted, cfg.medium_init);
+    }
     // The tracking's renders are its own phase, not the optimisation's steps.
     STEP_TIMES.with(|t| *t.borrow_mut() = [0.0; 4]);
     let mut report = optimise(&mut pp, &fitted, cfg, &mut progress)?;

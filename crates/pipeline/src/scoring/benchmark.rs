@@ -60,6 +60,10 @@ pub struct SequenceBench {
     pub novel_lpips: Pair,
     pub restored_psnr: Pair,
     pub rendered_j_psnr: Pair,
+    /// What `restored/` can reach: the recorded frames restored with the true depth and medium
+    /// (the same `t_min` clamp, from the same 8-bit frames), PSNR on the same pixels; `None`
+    /// when the ground truth has no medium.
+    pub restored_bound_psnr: Option<f64>,
 }
 
 fn f64v(v: &[f32]) -> Vec<f64> {
@@ -191,6 +195,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
     let (mut ar_m, mut ar_b, mut ar_n) = (0.0, 0.0, 0usize);
     let (mut inter, mut union) = (0usize, 0usize);
     let (mut j_m, mut j_b, mut r_m) = (Vec::new(), Vec::new(), Vec::new());
+    let mut r_bound = Some(Vec::new());
     for i in 0..n {
         let water = gt
             .mask(MaskKind::Water, i)?
@@ -234,6 +239,17 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             ))
         })?;
         r_m.push(masked_psnr(&restored.data, &clean, &surface));
+        r_bound = match (r_bound, gt.medium(i)?) {
+            (Some(mut v), Some(m)) => {
+                let raw = gt.rgb(Layer::Images, i)?.data;
+                let j = nemosplat_medium::restore(&raw, &gd, &m, nemosplat_medium::DEFAULT_T_MIN)
+                    .map_err(|e| invalid(format!("{name}: restoring frame {i}: {e}")))?;
+                let j: Vec<f32> = j.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+                v.push(masked_psnr(&j, &clean, &surface));
+                Some(v)
+            }
+            _ => None,
+        };
     }
     // The IoU of two empty masks is 1 (nothing to find, nothing found), of "none" otherwise 0.
     let iou = crate::scoring::calibration::iou((inter as u64, union as u64));
@@ -270,6 +286,7 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             baseline: mean(&j_b),
             higher_is_better: true,
         },
+        restored_bound_psnr: r_bound.map(|v| mean(&v)),
     })
 }
 
@@ -332,6 +349,23 @@ pub fn table(rows: &[SequenceBench]) -> String {
         ));
     }
     md.push_str("\nEach cell: model / baseline.\n");
+    let bounds: Vec<String> = rows
+        .iter()
+        .filter_map(|r| r.restored_bound_psnr.map(|b| format!("{} {b:.3}", r.name)))
+        .collect();
+    if bounds.len() == rows.len() {
+        let k = rows.len() as f64;
+        let m = rows
+            .iter()
+            .filter_map(|r| r.restored_bound_psnr)
+            .sum::<f64>()
+            / k;
+        md.push_str(&format!(
+            "\nrestored J with the true depth and medium (what `restored/` can reach from 8-bit \
+             frames with the transmission clamped at t_min), PSNR dB: {}; mean {m:.3}.\n",
+            bounds.join(", ")
+        ));
+    }
     md
 }
 
@@ -516,6 +550,7 @@ mod tests {
             novel_lpips: p(false),
             restored_psnr: p(true),
             rendered_j_psnr: p(true),
+            restored_bound_psnr: None,
         }
     }
 
