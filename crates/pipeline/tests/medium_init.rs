@@ -9,7 +9,10 @@ use rand_chacha::ChaCha8Rng;
 
 // Two all-water frames of 64x48 hold more pixels than MIN_SAMPLES: the test below is refused
 // for having no surface, not for being small.
-const _: () = assert!(2 * 64 * 48 >= MIN_SAMPLES, "the all-water case is too small");
+const _: () = assert!(
+    2 * 64 * 48 >= MIN_SAMPLES,
+    "the all-water case is too small"
+);
 
 const BETA_D: [f32; 3] = [0.55, 0.30, 0.26];
 const BETA_B: [f32; 3] = [0.30, 0.34, 0.28];
