@@ -8,7 +8,8 @@ use nemosplat_pipeline::refinement::objective::{
     blur, frame_loss, ssim_with_grad, MediumView, ObjectiveWeights, Rendered,
 };
 use nemosplat_pipeline::refinement::{
-    apply_left, focal_grad, fuse_evidence, resize_area, Holdout, RefineConfig,
+    apply_left, focal_grad, fuse_evidence, open_water, resize_area, Holdout, RefineConfig,
+    WATER_COLOUR_TOLERANCE,
 };
 use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
 use rand::{Rng, SeedableRng};
@@ -419,6 +420,29 @@ fn holdout_selection_and_bad_options() {
     RefineConfig::default()
         .check()
         .expect("the defaults are valid");
+}
+
+#[test]
+fn open_water_needs_no_coverage_and_the_veiling_light_or_the_networks_word() {
+    let b = [0.1, 0.4, 0.3];
+    let near = WATER_COLOUR_TOLERANCE * 0.9;
+    let far = WATER_COLOUR_TOLERANCE * 1.1;
+    // (coverage, network depth, recorded colour) -> open water?
+    let cases: [(f32, f32, [f32; 3], bool); 6] = [
+        (0.9, 0.0, b, false),              // covered: a surface, whatever else
+        (0.1, 0.0, [0.9, 0.1, 0.1], true), // uncovered, the network saw water
+        (0.1, 2.0, b, true),               // uncovered, records B_inf
+        (0.1, 2.0, [b[0] + near, b[1] - near, b[2] + near], true),
+        (0.1, 2.0, [b[0] + far, b[1] - far, b[2] + far], false), // a missed surface
+        (0.49, 2.0, [0.5, 0.5, 0.5], false),
+    ];
+    let alpha: Vec<f32> = cases.iter().map(|c| c.0).collect();
+    let prior: Vec<f32> = cases.iter().map(|c| c.1).collect();
+    let rgb: Vec<f32> = cases.iter().flat_map(|c| c.2).collect();
+    let got = open_water(&alpha, &prior, &rgb, b, 0.5);
+    for (k, (c, g)) in cases.iter().zip(&got).enumerate() {
+        assert_eq!(*g, c.3, "case {k}: {c:?}");
+    }
 }
 
 #[test]

@@ -144,6 +144,9 @@ pub struct RefineConfig {
     pub gray_world: f64,
     /// Weight of the open-water prior (coverage of hazy surfaces, [`objective`]).
     pub open_water: f64,
+    /// Multiplier of 3DGS's learning rates for the Gaussians' colours, opacities, scales and
+    /// rotations (3DGS tunes them for 30k steps; a refinement has a few hundred).
+    pub lr_scale: f64,
     /// Highest SH degree, reached step by step over the first half.
     pub sh_degree: usize,
     /// Adaptive density control: from, until (fractions of the steps), every (steps).
@@ -192,6 +195,7 @@ impl Default for RefineConfig {
             jerlov: 1.0,
             gray_world: 1.0,
             open_water: 0.1,
+            lr_scale: 1.0,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -229,6 +233,9 @@ impl RefineConfig {
         }
         if self.max_width < 16 {
             return bad(format!("max_width {} is below 16 pixels", self.max_width));
+        }
+        if !(self.lr_scale.is_finite() && self.lr_scale > 0.0) {
+            return bad(format!("lr_scale {} must be positive", self.lr_scale));
         }
         if self.sh_degree > 4 {
             return bad(format!("sh_degree {} is above 4", self.sh_degree));
@@ -1065,13 +1072,14 @@ fn optimise(
         let gr = render_backward(&g, &cam, &RenderSettings::default(), &r, &cot)?;
         let tu = Instant::now();
         STEP_TIMES.with(|t| t.borrow_mut()[2] += (tu - tb).as_secs_f64());
+        let lr = cfg.lr_scale as f32;
         let rates = Rates {
             means: 1.6e-4 * extent * (0.01f32).powf(frac),
-            quats: 1e-3,
-            scales: 5e-3,
-            opac: 2.5e-2,
-            sh_dc: 2.5e-3,
-            sh_rest: 2.5e-3 / 20.0,
+            quats: 1e-3 * lr,
+            scales: 5e-3 * lr,
+            opac: 2.5e-2 * lr,
+            sh_dc: 2.5e-3 * lr,
+            sh_rest: 2.5e-3 / 20.0 * lr,
         };
         let ndc = (0.5 * size.0 as f32, 0.5 * size.1 as f32);
         let ns = p.static_g.len();
@@ -1378,13 +1386,27 @@ fn write_back(
             Ok(resize_area(&rw.alpha, ww, wh, 1, w, h))
         };
         let alpha = coverage(&concat(&pp.params.static_g, &pp.params.dynamic[near]))?;
-        maps.water = alpha.iter().map(|&a| a < cfg.water_alpha).collect();
-        maps.depth = r
-            .depth_expected
-            .iter()
-            .zip(&maps.water)
-            .map(|(&d, &wt)| if wt { rec.scene.water_depth } else { d })
+        let prior = resize_area(&pp.frames[i].prior[0], ww, wh, 1, w, h);
+        let open = open_water(
+            &alpha,
+            &prior,
+            &recorded[i],
+            maps.medium.b_inf,
+            cfg.water_alpha,
+        );
+        maps.depth = (0..w * h)
+            .map(|q| {
+                if open[q] {
+                    rec.scene.water_depth
+                } else if alpha[q] < cfg.water_alpha {
+                    // A surface the refined scene does not cover: the network's depth.
+                    prior[q]
+                } else {
+                    r.depth_expected[q]
+                }
+            })
             .collect();
+        maps.water = open;
         if cfg.split == SplitUpdate::Consistency {
             let dyn_alpha = coverage(&pp.params.dynamic[near])?;
             maps.dynamic_prob = pp.net_prob[i]
@@ -1408,6 +1430,34 @@ fn write_back(
         };
     }
     Ok(())
+}
+
+/// Mean absolute difference from `B_inf` (over the channels) below which an uncovered pixel's
+/// recording is the veiling light: a ray that meets no surface records `B_inf`, so an uncovered
+/// pixel that differs more holds a surface the refined scene missed (measured with direct
+/// tracking on coral_201: at 0.03 every open-water pixel passes and 44 % of the surfaces the
+/// rebuilt scene leaves uncovered, 15 % on boulder_201).
+pub const WATER_COLOUR_TOLERANCE: f32 = 0.03;
+
+/// The refined water mask, `[H, W]`: where the refined scene's coverage `alpha` stays below
+/// `water_alpha` and either the network saw no surface (`prior <= 0`) or the recording `rgb`
+/// looks like the veiling light `b_inf` ([`WATER_COLOUR_TOLERANCE`]).
+pub fn open_water(
+    alpha: &[f32],
+    prior: &[f32],
+    rgb: &[f32],
+    b_inf: [f32; 3],
+    water_alpha: f32,
+) -> Vec<bool> {
+    alpha
+        .iter()
+        .zip(prior)
+        .zip(rgb.chunks_exact(3))
+        .map(|((&a, &d), px)| {
+            let off = (0..3).map(|c| (px[c] - b_inf[c]).abs()).sum::<f32>() / 3.0;
+            a < water_alpha && (d <= 0.0 || off < WATER_COLOUR_TOLERANCE)
+        })
+        .collect()
 }
 
 /// The contact sheet's frames as the feed-forward scene renders them (`I_obs`, `J_GS`).
