@@ -371,9 +371,8 @@ pub struct RefineFlags {
     pub refine_split: Option<ToggleArg>,
     /// Frame-to-frame pose tracking before the refinement, with the static set rebuilt in the
     /// tracked poses: `direct` (image alignment, follows fast motion), `photometric` (the
-    /// rasterizer's pose gradient alone, slow paths) [default: off: tracking helps slow paths
-    /// but its rebuilt scene renders fast orbits worse, see docs/BENCHMARKS.md; never with
-    /// --refine-camera off].
+    /// rasterizer's pose gradient alone, slow paths), `off` (the network's poses and static set
+    /// are the start) [default: direct; never with --refine-camera off].
     #[arg(long, value_enum)]
     pub refine_track: Option<PoseTracking>,
     /// Where the refined medium starts: `veiling-light` (B_inf from the recorded open water,

@@ -145,7 +145,10 @@ pub struct RefineConfig {
     /// Weight of the open-water prior (coverage of hazy surfaces, [`objective`]).
     pub open_water: f64,
     /// Multiplier of 3DGS's learning rates for the Gaussians' colours, opacities, scales and
-    /// rotations (3DGS tunes them for 30k steps; a refinement has a few hundred).
+    /// rotations: 3DGS tunes them for 30k steps, a refinement has a few hundred, in which a
+    /// Gaussian seen in a third of the frames is stepped ~170 times. 4 measured on coral_201
+    /// with direct tracking: novel views 27.77 -> 28.98 dB, LPIPS 0.408 -> 0.383, restored J
+    /// 13.8 -> 14.3 dB (`docs/BENCHMARKS.md`).
     pub lr_scale: f64,
     /// Highest SH degree, reached step by step over the first half.
     pub sh_degree: usize,
@@ -174,7 +177,7 @@ pub struct RefineConfig {
     pub split: SplitUpdate,
     /// Pose steps for each held-out frame.
     pub holdout_pose_steps: usize,
-    /// Photometric pose tracking before the optimisation ([`track`]); skipped when the cameras
+    /// Pose tracking before the optimisation ([`track`]); skipped when the cameras
     /// are not refined.
     pub track: PoseTracking,
     /// Pose steps for each tracked frame.
@@ -195,7 +198,7 @@ impl Default for RefineConfig {
             jerlov: 1.0,
             gray_world: 1.0,
             open_water: 0.1,
-            lr_scale: 1.0,
+            lr_scale: 4.0,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -211,7 +214,7 @@ impl Default for RefineConfig {
             medium_init: MediumInit::VeilingLight,
             split: SplitUpdate::Off,
             holdout_pose_steps: 60,
-            track: PoseTracking::Off,
+            track: PoseTracking::Direct,
             track_steps: 30,
         }
     }

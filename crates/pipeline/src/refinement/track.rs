@@ -24,23 +24,22 @@ use nemosplat_splat::Gaussians;
 
 /// Whether and how the cameras are tracked before the refinement.
 ///
-/// Off by default: measured on the 6 held-out sequences (`docs/BENCHMARKS.md`), on the Boulder
-/// and Deepsea paths tracking lowers the ATE 3.5-5x and lifts the novel views (boulder_202
-/// +4.9 dB), but on the Coral orbit (7.4 degrees a frame) the scene rebuilt in the tracked
-/// poses renders worse than the refined feed-forward scene, even where [`Self::Direct`] finds
-/// the path (coral_201 ATE 3.39 -> 0.98).
+/// [`Self::Direct`] by default since the refined medium starts from the recorded open water
+/// and uncovered surfaces stay surfaces (2026-12-21, `docs/BENCHMARKS.md`): before that the
+/// holes of the scene rebuilt in the tracked poses were filled with a too-dark veiling light
+/// and written as open water, and the Coral orbits rendered worse tracked than untracked.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum PoseTracking {
     /// Direct image alignment ([`super::direct`]) with a fitted depth-range exponent, then the
     /// rasterizer's polish; follows large motions (module doc).
+    #[default]
     Direct,
     /// The rasterizer's pose gradient alone from no motion or constant velocity (30 Adam steps
     /// a frame cover about 2 degrees: slow paths only).
     Photometric,
     /// The network's poses and static set are the start.
-    #[default]
     Off,
 }
 
