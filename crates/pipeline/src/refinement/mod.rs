@@ -131,7 +131,9 @@ pub struct RefineConfig {
     pub seed: u64,
     /// Frames are fitted at most this wide (the outputs keep the input size).
     pub max_width: usize,
-    /// Fraction of the steps at half the working resolution.
+    /// Fraction of the steps at half the working resolution (a half-size step costs about a
+    /// third of a full one: 700 steps with half of them coarse cost ~17 % more than 500 with 30 %
+    /// and gave coral_201 +0.29 dB, boulder_201 +0.07 dB of novel views, `docs/BENCHMARKS.md`).
     pub coarse_fraction: f64,
     /// D-SSIM's share of the rendering loss (3DGS: 0.2).
     pub dssim: f64,
@@ -187,11 +189,11 @@ pub struct RefineConfig {
 impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
-            steps: 500,
+            steps: 700,
             time_limit_s: None,
             seed: 0,
             max_width: 320,
-            coarse_fraction: 0.3,
+            coarse_fraction: 0.5,
             dssim: 0.2,
             depth_prior: 0.05,
             tv: 0.01,
