@@ -8,8 +8,8 @@ use nemosplat_pipeline::refinement::objective::{
     blur, frame_loss, ssim_with_grad, MediumView, ObjectiveWeights, Rendered,
 };
 use nemosplat_pipeline::refinement::{
-    apply_left, focal_grad, fuse_evidence, open_water, resize_area, Holdout, RefineConfig,
-    WATER_COLOUR_TOLERANCE,
+    apply_left, floor_to_footprint, focal_grad, fuse_evidence, open_water, resize_area, Holdout,
+    RefineConfig, WATER_COLOUR_TOLERANCE,
 };
 use nemosplat_splat::{render, render_backward, Camera, Cotangents, Gaussians, RenderSettings};
 use rand::{Rng, SeedableRng};
@@ -443,6 +443,46 @@ fn open_water_needs_no_coverage_and_the_veiling_light_or_the_networks_word() {
     for (k, (c, g)) in cases.iter().zip(&got).enumerate() {
         assert_eq!(*g, c.3, "case {k}: {c:?}");
     }
+}
+
+#[test]
+fn dynamic_gaussians_are_widened_to_the_footprint_floor_only() {
+    // Camera at the origin looking down +z, fx = 200 at 100x80.
+    let eye = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let cam = Camera::<f32>::from_parts(100, 80, [200.0, 200.0, 50.0, 40.0], eye);
+    let mut g = Gaussians::<f32>::empty(0);
+    // At z = 4: 0.5 px is 0.01. Axes 0.001 (raised), 0.05 (kept), 0.0099 (raised).
+    // Behind the camera: untouched.
+    for (z, s) in [
+        (4.0f32, [0.001f32, 0.05, 0.0099]),
+        (-1.0, [0.001, 0.001, 0.001]),
+    ] {
+        g.means.extend([0.1, -0.2, z]);
+        g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
+        g.log_scales.extend(s.map(f32::ln));
+        g.opacity_logits.push(0.0);
+        g.sh.extend([0.0; 3]);
+    }
+    let before = g.log_scales.clone();
+    floor_to_footprint(&mut g, &cam, 0.5);
+    let got: Vec<f32> = g.log_scales.iter().map(|v| v.exp()).collect();
+    for (a, want) in [0.01f32, 0.05, 0.01].iter().enumerate() {
+        assert!(
+            (got[a] - want).abs() < 1e-6,
+            "axis {a}: {} against {want}",
+            got[a]
+        );
+    }
+    assert_eq!(
+        &g.log_scales[3..],
+        &before[3..],
+        "a Gaussian behind the camera moved"
+    );
 }
 
 #[test]

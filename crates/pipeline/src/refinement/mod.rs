@@ -849,7 +849,14 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
             .scene
             .dynamic
             .iter()
-            .map(|d| d.to_splat().with_sh_degree(cfg.sh_degree))
+            .zip(&rec.frames)
+            .map(|(d, f)| {
+                let mut g = d.to_splat().with_sh_degree(cfg.sh_degree);
+                let k = f.intrinsics;
+                let cam = Camera::from_parts(w, h, [k.fx, k.fy, k.cx, k.cy], f.cam_from_world);
+                floor_to_footprint(&mut g, &cam, DYNAMIC_MIN_FOOTPRINT_PX);
+                g
+            })
             .collect(),
         poses: rec.frames.iter().map(|f| f.cam_from_world).collect(),
         fx,
@@ -911,6 +918,31 @@ fn initialise_medium(pp: &mut Prepared, fitted: &[usize], mode: MediumInit) {
     if mode == MediumInit::Estimated {
         m.res_d.fill(0.0);
         m.res_b.fill(0.0);
+    }
+}
+
+/// Smallest standard deviation of a dynamic Gaussian, in pixels of its own frame at the input
+/// size. The network's per-pixel dynamic Gaussians are about 0.3 px wide: from their own pose
+/// they tile the frame, from any other (a held-out frame, a novel view) they alias into a
+/// dotted grid (seen on boulder_201's turtle and deepsea_201's jellyfish); Mip-Splatting's 3D
+/// filter at the sampling rate of the frame that saw them.
+pub const DYNAMIC_MIN_FOOTPRINT_PX: f64 = 0.5;
+
+/// Raises every axis of `g` whose standard deviation is below `px` pixels of `cam` at the
+/// Gaussian's depth to that size.
+pub fn floor_to_footprint(g: &mut Gaussians<f32>, cam: &Camera<f32>, px: f64) {
+    let v = &cam.cam_from_world;
+    for i in 0..g.len() {
+        let x = [g.means[3 * i], g.means[3 * i + 1], g.means[3 * i + 2]];
+        let z = v[2][0] * x[0] + v[2][1] * x[1] + v[2][2] * x[2] + v[2][3];
+        if z <= 0.0 {
+            continue;
+        }
+        let floor = (px * f64::from(z) / f64::from(cam.fx)).ln() as f32;
+        for a in 0..3 {
+            let ls = &mut g.log_scales[3 * i + a];
+            *ls = ls.max(floor);
+        }
     }
 }
 
