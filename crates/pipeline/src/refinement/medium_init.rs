@@ -102,7 +102,7 @@ fn veiling_light(frames: &[FrameView<'_>]) -> Vec<Option<[f32; 3]>> {
 struct Bin {
     z: f64,
     dark: [f64; 3],
-    samples: Vec<(f32, [f32; 3])>,
+    mean: [f64; 3],
 }
 
 /// Surface samples `(z, rgb)` of every frame, a fixed stride apart, finite and in range.
@@ -146,17 +146,15 @@ fn depth_bins(mut s: Vec<(f32, [f32; 3])>) -> Vec<Bin> {
             }
             let z = part.iter().map(|p| f64::from(p.0)).sum::<f64>() / part.len() as f64;
             let mut dark = [0.0; 3];
-            for (c, d) in dark.iter_mut().enumerate() {
+            let mut mean = [0.0; 3];
+            for c in 0..3 {
                 let mut v: Vec<f32> = part.iter().map(|p| p.1[c]).collect();
+                mean[c] = v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
                 let q = v.len() / 100;
                 v.select_nth_unstable_by(q, f32::total_cmp);
-                *d = f64::from(v[q]);
+                dark[c] = f64::from(v[q]);
             }
-            Some(Bin {
-                z,
-                dark,
-                samples: part.to_vec(),
-            })
+            Some(Bin { z, dark, mean })
         })
         .collect()
 }
@@ -183,13 +181,7 @@ fn fit_attenuation(bins: &[Bin], b_inf: f64, beta_b: f64, c: usize) -> f64 {
         .iter()
         .map(|b| {
             let back = b_inf * (1.0 - (-beta_b * b.z).exp());
-            let m = b
-                .samples
-                .iter()
-                .map(|s| f64::from(s.1[c]) - back)
-                .sum::<f64>()
-                / b.samples.len() as f64;
-            (b.z, m.max(1e-4).ln())
+            (b.z, (b.mean[c] - back).max(1e-4).ln())
         })
         .collect();
     let n = pts.len() as f64;
@@ -205,10 +197,20 @@ fn fit_attenuation(bins: &[Bin], b_inf: f64, beta_b: f64, c: usize) -> f64 {
     -sxy / sxx
 }
 
-/// The estimate of the module's doc from `frames` (the fitted ones); `network_b_inf`: the
-/// network's `B_inf` of the same frames, used when none shows open water. `None` when the
-/// frames hold fewer than [`MIN_SAMPLES`] surface pixels.
-pub fn estimate(frames: &[FrameView<'_>], network_b_inf: &[[f32; 3]]) -> Option<MediumEstimate> {
+/// Step 1's result: every frame's `B_inf` (`None` where the caller keeps its own: no frame
+/// shows open water) and the mean over the frames that show it (the network's mean when none
+/// does).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VeilingLights {
+    pub per_frame: Vec<Option<[f32; 3]>>,
+    pub mean: [f64; 3],
+}
+
+/// Step 1 alone; `None` without frames.
+pub fn veiling_lights(
+    frames: &[FrameView<'_>],
+    network_b_inf: &[[f32; 3]],
+) -> Option<VeilingLights> {
     let mut b_inf = veiling_light(frames);
     let seen: Vec<[f32; 3]> = b_inf.iter().flatten().copied().collect();
     let pool = if seen.is_empty() {
@@ -228,6 +230,20 @@ pub fn estimate(frames: &[FrameView<'_>], network_b_inf: &[[f32; 3]]) -> Option<
         let m = mean_b.map(|v| v as f32);
         b_inf.iter_mut().for_each(|b| *b = Some(b.unwrap_or(m)));
     }
+    Some(VeilingLights {
+        per_frame: b_inf,
+        mean: mean_b,
+    })
+}
+
+/// The estimate of the module's doc from `frames` (the fitted ones); `network_b_inf`: the
+/// network's `B_inf` of the same frames, used when none shows open water. `None` when the
+/// frames hold fewer than [`MIN_SAMPLES`] surface pixels.
+pub fn estimate(frames: &[FrameView<'_>], network_b_inf: &[[f32; 3]]) -> Option<MediumEstimate> {
+    let VeilingLights {
+        per_frame: b_inf,
+        mean: mean_b,
+    } = veiling_lights(frames, network_b_inf)?;
     let samples = surface_samples(frames);
     if samples.len() < MIN_SAMPLES {
         return None;

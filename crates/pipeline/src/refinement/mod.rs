@@ -880,8 +880,9 @@ fn prepare(rec: &Reconstruction, recorded: &[Vec<f32>], cfg: &RefineConfig) -> R
 }
 
 /// The medium's start estimated from the fitted frames ([`medium_init`]): every frame's
-/// globals set, the residual grids zeroed; a held-out frame takes its nearest fitted frame's
-/// `B_inf`. Keeps the network's medium when the frames give no estimate.
+/// `B_inf` (a held-out frame takes its nearest fitted frame's) and, for
+/// [`MediumInit::Estimated`], its betas with the residual grids zeroed (only that mode pays
+/// for the depth bins). Keeps the network's medium where the frames give no estimate.
 fn initialise_medium(pp: &mut Prepared, fitted: &[usize], mode: MediumInit) {
     let views: Vec<medium_init::FrameView<'_>> = fitted
         .iter()
@@ -891,14 +892,27 @@ fn initialise_medium(pp: &mut Prepared, fitted: &[usize], mode: MediumInit) {
         })
         .collect();
     let net_b: Vec<[f32; 3]> = fitted.iter().map(|&i| pp.params.medium.b_inf(i)).collect();
-    let Some(est) = medium_init::estimate(&views, &net_b) else {
-        tracing::warn!("too few surface pixels to estimate the medium: the network's stays");
-        return;
+    let (b_inf, betas) = match mode {
+        MediumInit::Estimated => match medium_init::estimate(&views, &net_b) {
+            Some(e) => {
+                tracing::info!(beta_d = ?e.beta_d, beta_b = ?e.beta_b, "estimated medium");
+                (e.b_inf, Some((e.beta_d, e.beta_b)))
+            }
+            None => {
+                tracing::warn!(
+                    "too few surface pixels to estimate the medium: the network's stays"
+                );
+                return;
+            }
+        },
+        _ => match medium_init::veiling_lights(&views, &net_b) {
+            Some(v) => (v.per_frame, None),
+            None => return,
+        },
     };
-    tracing::info!(beta_d = ?est.beta_d, beta_b = ?est.beta_b, "estimated medium");
     let m = &mut pp.params.medium;
     for (k, &i) in fitted.iter().enumerate() {
-        if let Some(b) = est.b_inf[k] {
+        if let Some(b) = b_inf[k] {
             m.b_inf[3 * i..3 * i + 3].copy_from_slice(&b);
         }
     }
@@ -908,14 +922,14 @@ fn initialise_medium(pp: &mut Prepared, fitted: &[usize], mode: MediumInit) {
             let b = m.b_inf(near);
             m.b_inf[3 * i..3 * i + 3].copy_from_slice(&b);
         }
-        if mode == MediumInit::Estimated {
+        if let Some((bd, bb)) = betas {
             for c in 0..3 {
-                m.log_beta_d[3 * i + c] = est.beta_d[c].ln();
-                m.log_beta_b[3 * i + c] = est.beta_b[c].ln();
+                m.log_beta_d[3 * i + c] = bd[c].ln();
+                m.log_beta_b[3 * i + c] = bb[c].ln();
             }
         }
     }
-    if mode == MediumInit::Estimated {
+    if betas.is_some() {
         m.res_d.fill(0.0);
         m.res_b.fill(0.0);
     }
