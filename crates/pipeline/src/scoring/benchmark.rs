@@ -228,11 +228,8 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
             &clean,
             &surface,
         ));
-        j_b.push(masked_psnr(
-            &gt.rgb(Layer::Images, i)?.data,
-            &clean,
-            &surface,
-        ));
+        let raw = gt.rgb(Layer::Images, i)?.data;
+        j_b.push(masked_psnr(&raw, &clean, &surface));
         let restored = pred.rgb(Layer::Restored, i).map_err(|e| {
             invalid(format!(
                 "{name}: no restored/ frame {i} (reconstruct again with this version): {e}"
@@ -241,7 +238,6 @@ fn bench_one(pred: &Sequence, gt: &Sequence, lpips: &Lpips, name: &str) -> Resul
         r_m.push(masked_psnr(&restored.data, &clean, &surface));
         r_bound = match (r_bound, gt.medium(i)?) {
             (Some(mut v), Some(m)) => {
-                let raw = gt.rgb(Layer::Images, i)?.data;
                 let j = nemosplat_medium::restore(&raw, &gd, &m, nemosplat_medium::DEFAULT_T_MIN)
                     .map_err(|e| invalid(format!("{name}: restoring frame {i}: {e}")))?;
                 let j: Vec<f32> = j.iter().map(|v| v.clamp(0.0, 1.0)).collect();
