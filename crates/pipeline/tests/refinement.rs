@@ -413,6 +413,18 @@ fn holdout_selection_and_bad_options() {
             dssim: 1.5,
             ..RefineConfig::default()
         },
+        RefineConfig {
+            lr_scale: 0.0,
+            ..RefineConfig::default()
+        },
+        RefineConfig {
+            dynamic_lr_scale: f64::NAN,
+            ..RefineConfig::default()
+        },
+        RefineConfig {
+            dynamic_lr_scale: -2.0,
+            ..RefineConfig::default()
+        },
     ];
     for c in bad {
         assert!(c.check().is_err(), "{c:?} must be refused");

@@ -152,6 +152,12 @@ pub struct RefineConfig {
     /// with direct tracking: novel views 27.77 -> 28.98 dB, LPIPS 0.408 -> 0.383, restored J
     /// 13.8 -> 14.3 dB (`docs/BENCHMARKS.md`).
     pub lr_scale: f64,
+    /// A further factor on the dynamic Gaussians' rates (all of them, means included): each
+    /// frame's dynamic set is stepped only when its frame is drawn, about `steps / frames`
+    /// times (15 at the defaults for 48 frames), where the static set is stepped every step.
+    /// 3 measured on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
+    /// 0.122 -> 0.116, J_GS 18.00 -> 18.13 dB (`docs/BENCHMARKS.md`).
+    pub dynamic_lr_scale: f64,
     /// Highest SH degree, reached step by step over the first half.
     pub sh_degree: usize,
     /// Adaptive density control: from, until (fractions of the steps), every (steps).
@@ -201,6 +207,7 @@ impl Default for RefineConfig {
             gray_world: 1.0,
             open_water: 0.1,
             lr_scale: 4.0,
+            dynamic_lr_scale: 3.0,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -241,6 +248,12 @@ impl RefineConfig {
         }
         if !(self.lr_scale.is_finite() && self.lr_scale > 0.0) {
             return bad(format!("lr_scale {} must be positive", self.lr_scale));
+        }
+        if !(self.dynamic_lr_scale.is_finite() && self.dynamic_lr_scale > 0.0) {
+            return bad(format!(
+                "dynamic_lr_scale {} must be positive",
+                self.dynamic_lr_scale
+            ));
         }
         if self.sh_degree > 4 {
             return bad(format!("sh_degree {} is above 4", self.sh_degree));
@@ -437,6 +450,20 @@ struct Rates {
     opac: f32,
     sh_dc: f32,
     sh_rest: f32,
+}
+
+impl Rates {
+    /// Every rate times `k`.
+    fn scaled(&self, k: f32) -> Self {
+        Rates {
+            means: self.means * k,
+            quats: self.quats * k,
+            scales: self.scales * k,
+            opac: self.opac * k,
+            sh_dc: self.sh_dc * k,
+            sh_rest: self.sh_rest * k,
+        }
+    }
 }
 
 /// Updates the Gaussians `g` from gradients `gr` of the entries `range` of a concatenated set.
@@ -1140,7 +1167,7 @@ fn optimise(
             &mut st_dyn[i],
             &gr,
             ns,
-            &rates,
+            &rates.scaled(cfg.dynamic_lr_scale as f32),
             active,
             ndc,
         );
