@@ -188,8 +188,16 @@ pub struct RefineConfig {
     /// Pose tracking before the optimisation ([`track`]); skipped when the cameras
     /// are not refined.
     pub track: PoseTracking,
-    /// Pose steps for each tracked frame.
+    /// Pose steps through the rasterizer for each frame tracked `photometric`.
     pub track_steps: usize,
+    /// Pose steps through the rasterizer after each `direct` alignment (the previous frame
+    /// lifted to a Gaussian a pixel and rendered into the next; kept where it renders better).
+    /// 0: none. 30 until 2026-12-21: on boulder_201 (`refine` of the feed-forward) dropping
+    /// the polish took novel views 33.26 -> 35.64 dB, LPIPS 0.113 -> 0.061, ATE 0.105 -> 0.061,
+    /// and the tracking 59 -> 8 s; on coral_201 30.28 -> 31.24 dB, ATE 0.61 -> 0.55
+    /// (`docs/BENCHMARKS.md`; a likely cause: the lifted frame rendered from the new pose has
+    /// holes and stretched splats at its silhouettes, which the polish fits the pose to).
+    pub polish_steps: usize,
 }
 
 impl Default for RefineConfig {
@@ -225,6 +233,7 @@ impl Default for RefineConfig {
             holdout_pose_steps: 60,
             track: PoseTracking::Direct,
             track_steps: 30,
+            polish_steps: 0,
         }
     }
 }

@@ -5,8 +5,10 @@
 //! it, first by direct image alignment of `a`'s recording, placed in 3-D by the network's depth
 //! (whose relative accuracy is much better than its poses'), onto `b`'s ([`super::direct`]:
 //! Gauss-Newton over a pyramid, from no motion or the last step's motion, constant velocity),
-//! then polished through the rasterizer: `a` lifted to one small Gaussian per pixel, rendered
-//! into `b`, `b`'s pose alone fitted to `b`'s recording ([`super::fit_pose`], L1 + D-SSIM). The
+//! then, only with `polish_steps > 0` (off by default: it made the poses and the views worse,
+//! `RefineConfig::polish_steps`), polished through the rasterizer: `a` lifted to one small
+//! Gaussian per pixel, rendered into `b`, `b`'s pose alone fitted to `b`'s recording
+//! ([`super::fit_pose`], L1 + D-SSIM). The
 //! hazy recording is compared with the hazy recording (no medium): between neighbouring frames
 //! the water changes little. Then the static set is rebuilt from every fitted frame's depth and
 //! restored colour in the tracked poses, and each frame's dynamic set is carried rigidly with
@@ -192,21 +194,27 @@ pub(super) fn track(
     let old_poses = pp.params.poses.clone();
     let as_is = DepthWarp::fixed(pp.extent, 1.0);
     let mut velocity: Option<[[f64; 4]; 4]> = None;
+    let fit_steps = if direct { cfg.polish_steps } else { steps };
     let mut steps_len: Vec<f64> = Vec::new();
     for (n, pair) in fitted.windows(2).enumerate() {
         let (a, b) = (pair[0], pair[1]);
         let fa = &pp.frames[a];
-        // Frame a at half the working size, every pixel: what b is fitted against.
+        // Frame a at half the working size, every pixel: what b is fitted against through the
+        // rasterizer (not needed by the direct alignment alone).
         let k = intrinsics_at(&pp.params, a, half.0);
-        let local = lift_frame(
-            &fa.target[1],
-            &fa.prior[1],
-            half,
-            k,
-            &pp.params.poses[a],
-            1,
-            4.0,
-        );
+        let local = if fit_steps > 0 || !direct {
+            lift_frame(
+                &fa.target[1],
+                &fa.prior[1],
+                half,
+                k,
+                &pp.params.poses[a],
+                1,
+                4.0,
+            )
+        } else {
+            Gaussians::empty(0)
+        };
         let mut probe = SceneParams {
             static_g: local,
             dynamic: vec![Gaussians::empty(0)],
@@ -226,8 +234,9 @@ pub(super) fn track(
         // The start: no motion, or the last step's motion again (constant velocity), whichever
         // matches b better (one bad step must not be extrapolated): in the direct alignment's
         // cost at its coarsest level for `Direct`, in the render at half size for
-        // `Photometric`. `Direct` then aligns from there. The rasterizer's pose gradient
-        // polishes the result, kept only if it renders b better.
+        // `Photometric`. `Direct` then aligns from there. With `Photometric` the rasterizer's
+        // pose gradient fits from there (`track_steps`); with `Direct` it polishes the
+        // alignment only when `polish_steps > 0` (kept if it renders b better).
         let mut start = IDENTITY;
         if let Some(v) = velocity {
             let better = if direct {
@@ -252,9 +261,14 @@ pub(super) fn track(
             _ => start,
         };
         probe.poses[0] = mul4(&moved, &pp.params.poses[a]);
-        let (pose, _) = polish(&mut probe, &loss_at, |p| {
-            fit_pose(p, 0, 0, 0, half, tb, pb, steps, pp.extent, &cfg_t)
-        })?;
+        let pose = if fit_steps == 0 {
+            probe.poses[0]
+        } else {
+            polish(&mut probe, &loss_at, |p| {
+                fit_pose(p, 0, 0, 0, half, tb, pb, fit_steps, pp.extent, &cfg_t)
+            })?
+            .0
+        };
         pp.params.poses[b] = orthonormal(&pose);
         // b_from_a: the motion of this step, assumed again for the next unless it is far
         // longer than the steps so far (then no motion is assumed).
