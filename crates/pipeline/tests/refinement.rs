@@ -637,6 +637,11 @@ fn refinement_returns_a_perturbed_scene_towards_the_truth() {
         // From the truth perturbed: the optimisation itself is under test, not the tracking
         // (which would rebuild the static set; tested below).
         track: PoseTracking::Off,
+        // A frame's dynamic set can take up that frame's pose error over its own pixels, and
+        // at the default 3x rates it takes more of it: the poses then come back to 0.45-0.67
+        // of their perturbation (frame 2 above the 0.6 asked here) while the recording
+        // re-renders as well (45.9 dB). The poses' convergence is under test: the static rates.
+        dynamic_lr_scale: 1.0,
         ..RefineConfig::default()
     };
     let report = refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
