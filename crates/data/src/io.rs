@@ -286,18 +286,20 @@ mod tests {
     /// A PNG whose header claims 100000 x 100000 pixels (its data is one pixel's) is refused
     /// from the header, naming the file, before 30 GB are asked for.
     #[test]
-    fn an_image_header_claiming_a_huge_size_is_refused_before_decoding() {
-        let dir = tempfile::tempdir().unwrap();
+    fn an_image_header_claiming_a_huge_size_is_refused_before_decoding(
+    ) -> std::result::Result<(), Box<dyn std::error::Error>> {
+        let dir = tempfile::tempdir()?;
         let path = dir.path().join("huge.png");
-        write_rgb_png(&path, &[0.5, 0.5, 0.5], 1, 1).unwrap();
-        let mut bytes = std::fs::read(&path).unwrap();
+        write_rgb_png(&path, &[0.5, 0.5, 0.5], 1, 1)?;
+        let mut bytes = std::fs::read(&path)?;
         // Signature (8), IHDR length (4), "IHDR" (4), width, height; the CRC covers type + data.
         bytes[16..20].copy_from_slice(&100_000u32.to_be_bytes());
         bytes[20..24].copy_from_slice(&100_000u32.to_be_bytes());
         let crc = crc32(&bytes[12..29]);
         bytes[29..33].copy_from_slice(&crc.to_be_bytes());
-        std::fs::write(&path, &bytes).unwrap();
+        std::fs::write(&path, &bytes)?;
         let e = read_rgb8(&path).expect_err("a lying header").to_string();
         assert!(e.contains("huge.png") && e.contains("100000x100000"), "{e}");
+        Ok(())
     }
 }

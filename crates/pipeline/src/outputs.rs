@@ -821,16 +821,16 @@ pub fn novel_views_at(rec: &Reconstruction, stamps: &[f64]) -> Vec<NovelView> {
 }
 
 #[cfg(test)]
-#[allow(clippy::expect_used)] // tests may panic
 mod tests {
     use super::interpolate_pose;
     use nemosplat_data::poses::rigid_from_quat;
 
     #[test]
-    fn interpolation_ends_at_both_poses_and_halves_the_turn() {
-        let a = rigid_from_quat([1.0, 0.0, 0.0, 0.0], [0.3, -0.2, 1.0]).expect("pose");
+    fn interpolation_ends_at_both_poses_and_halves_the_turn(
+    ) -> std::result::Result<(), Box<dyn std::error::Error>> {
+        let a = rigid_from_quat([1.0, 0.0, 0.0, 0.0], [0.3, -0.2, 1.0])?;
         let h = std::f64::consts::FRAC_PI_4; // a turn of pi/2 about y
-        let b = rigid_from_quat([h.cos(), 0.0, h.sin(), 0.0], [1.0, 0.5, -2.0]).expect("pose");
+        let b = rigid_from_quat([h.cos(), 0.0, h.sin(), 0.0], [1.0, 0.5, -2.0])?;
         for (t, want) in [(0.0, a), (1.0, b)] {
             let m = interpolate_pose(&a, &b, t);
             for i in 0..4 {
@@ -849,5 +849,6 @@ mod tests {
             (angle - std::f64::consts::FRAC_PI_4).abs() < 1e-9,
             "half turn {angle}"
         );
+        Ok(())
     }
 }

@@ -797,9 +797,10 @@ mod tests {
 
     /// Sizes from a configuration file are checked before anything is built from them.
     #[test]
-    fn oversized_configurations_are_refused_naming_the_field() {
+    fn oversized_configurations_are_refused_naming_the_field(
+    ) -> std::result::Result<(), Box<dyn std::error::Error>> {
         let ok = TrainConfig::default();
-        ok.validate().expect("the default configuration is valid");
+        ok.validate()?;
         type Edit = fn(&mut TrainConfig);
         let cases: [(&str, Edit); 5] = [
             ("lora.rank", |c| c.lora.rank = 1_000_000_000),
@@ -814,5 +815,6 @@ mod tests {
             let e = c.validate().expect_err(field).to_string();
             assert!(e.contains(field), "{field}: {e}");
         }
+        Ok(())
     }
 }

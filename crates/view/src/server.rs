@@ -289,12 +289,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn paths_out_of_the_folder_are_refused() {
-        let tmp = tempfile::tempdir().unwrap();
+    fn paths_out_of_the_folder_are_refused() -> std::result::Result<(), Box<dyn std::error::Error>>
+    {
+        let tmp = tempfile::tempdir()?;
         let root = tmp.path().join("rec");
-        std::fs::create_dir_all(root.join("scene")).unwrap();
-        std::fs::write(root.join("scene/a.ply"), b"x").unwrap();
-        std::fs::write(tmp.path().join("secret"), b"s").unwrap();
+        std::fs::create_dir_all(root.join("scene"))?;
+        std::fs::write(root.join("scene/a.ply"), b"x")?;
+        std::fs::write(tmp.path().join("secret"), b"s")?;
         assert!(
             resolve_inside(&root, "scene/a.ply").is_ok(),
             "a file inside"
@@ -320,13 +321,14 @@ mod tests {
         );
         #[cfg(unix)]
         {
-            std::os::unix::fs::symlink(tmp.path().join("secret"), root.join("link")).unwrap();
+            std::os::unix::fs::symlink(tmp.path().join("secret"), root.join("link"))?;
             assert_eq!(
                 resolve_inside(&root, "link"),
                 Err(403),
                 "a link out of the folder"
             );
         }
+        Ok(())
     }
 
     #[test]

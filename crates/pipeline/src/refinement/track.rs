@@ -19,7 +19,7 @@ use super::{
     evaluate, fit_pose, level_size, mul4, MediumRefine, Prepared, RefineConfig, SceneParams,
 };
 use crate::Result;
-use nemosplat_data::poses::invert_rigid;
+use nemosplat_data::poses::{invert_rigid, quat_wxyz_of, rigid_from_quat};
 use nemosplat_splat::quat::{rotmat_from_unit_wxyz, wxyz_from_rotmat};
 use nemosplat_splat::sh::SH_C0;
 use nemosplat_splat::Gaussians;
@@ -322,18 +322,8 @@ pub(super) fn track(
 /// through the wrong inverses), and the last frames' static set, lifted through sheared cameras,
 /// rendered as a blur (ATE 0.51, novel views 29.97 dB; 0.105 and 32.68 dB fixed).
 fn orthonormal(m: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-    let r = [
-        [m[0][0], m[0][1], m[0][2]],
-        [m[1][0], m[1][1], m[1][2]],
-        [m[2][0], m[2][1], m[2][2]],
-    ];
-    let (q, _) = nemosplat_splat::quat::normalize(wxyz_from_rotmat(&r));
-    let r = rotmat_from_unit_wxyz(q);
-    let mut out = *m;
-    for i in 0..3 {
-        out[i][..3].copy_from_slice(&r[i]);
-    }
-    out
+    // A near-rotation's quaternion always has a direction; the pose as it is otherwise.
+    rigid_from_quat(quat_wxyz_of(m), [m[0][3], m[1][3], m[2][3]]).unwrap_or(*m)
 }
 
 /// `probe`'s pose polished by `fit` and the loss `loss_at` (level 0) then; the pose as it was
@@ -552,7 +542,8 @@ mod tests {
 
     /// A frame lifted by its own depth renders back to itself from its own camera.
     #[test]
-    fn a_lifted_frame_renders_back_to_itself() {
+    fn a_lifted_frame_renders_back_to_itself() -> std::result::Result<(), Box<dyn std::error::Error>>
+    {
         let (w, h) = (48, 36);
         let k = [40.0, 40.0, 24.0, 18.0];
         let rgb: Vec<f32> = (0..w * h)
@@ -571,7 +562,7 @@ mod tests {
         let g = lift_frame(&rgb, &depth, (w, h), k, &pose, 1, 6.0);
         assert_eq!(g.len(), w * h, "one Gaussian a pixel");
         let cam = Camera::from_parts(w, h, k, pose);
-        let r = render(&g, &cam, &RenderSettings::default()).unwrap();
+        let r = render(&g, &cam, &RenderSettings::default())?;
         // Away from the border (where fewer neighbours overlap) the colours come back.
         let mut worst = 0.0f32;
         for v in 3..h - 3 {
@@ -583,6 +574,7 @@ mod tests {
             }
         }
         assert!(worst < 0.03, "worst colour error {worst}");
+        Ok(())
     }
 
     /// Constant-velocity chaining through `invert_rigid` (a transpose) amplifies a rotation's
