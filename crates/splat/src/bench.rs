@@ -169,3 +169,11 @@ pub fn measure(n: usize, w: usize, h: usize, repeats: usize, meter: &dyn PeakMet
         phases_ms: phases,
     })
 }
+
+/// The forward tile kernel alone: nanoseconds per evaluated 8-pixel block (sigma, exp and
+/// compositing) at the current SIMD level, median of `repeats` calls over one fully covered
+/// tile (see `raster::time_tile_kernel`).
+pub fn tile_kernel_ns_per_block(repeats: usize) -> f64 {
+    let (blocks, secs) = crate::raster::time_tile_kernel(500, repeats);
+    secs * 1e9 / blocks as f64
+}

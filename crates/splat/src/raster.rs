@@ -4,10 +4,11 @@
 //! (`shared/fixtures/raster/README.md`, conventions 6 and 7).
 //!
 //! Per tile, Gaussians are visited in ascending depth (ties by index, as CUB's stable radix sort
-//! gives) and each one only touches the pixels of its alpha >= 1/255 ellipse (widened by a pixel
-//! for rounding, and clipped to its opacity-aware box): outside it alpha < 1/255 by construction,
-//! so a pixel sees exactly the sequence that a per-pixel loop over all visible Gaussians would see,
-//! and the tile size cannot change a pixel's value. Pixels are processed in blocks of `LANES`
+//! gives) and each one only touches the pixel blocks of its opacity-aware box (the bounding box
+//! of its alpha >= 1/255 ellipse, widened by a pixel for rounding): outside the ellipse alpha <
+//! 1/255 by construction and the lane is skipped, so a pixel sees exactly the sequence that a
+//! per-pixel loop over all visible Gaussians would see, and the tile size cannot change a pixel's
+//! value. Pixels are processed in blocks of `LANES`
 //! with fixed-width, branch-free lane loops; `simd::multiversion!` compiles them per instruction
 //! set with identical results.
 
@@ -51,7 +52,7 @@ pub struct TileBins<T> {
     pub(crate) tile_size: usize,
     pub(crate) tiles_x: usize,
     pub(crate) tiles_y: usize,
-    /// Packed visible Gaussians (in Gaussian order).
+    /// Packed visible Gaussians, front to back (by depth, ties by Gaussian index).
     pub(crate) splats: Vec<Splat2d<T>>,
     /// Tile rectangle `[tx0, tx1, ty0, ty1)` of each packed splat.
     pub(crate) rects: Vec<[u32; 4]>,
@@ -246,18 +247,23 @@ pub(crate) fn bin_tiles<T: Real>(
         .map(|(vi, s)| (s.z.f64().to_bits(), vi as u32))
         .collect();
     order.par_sort_unstable();
+    // The packed arrays in that order, so that the row lists below and the row workers'
+    // per-tile lists read them front to back instead of gathering by depth across the whole
+    // array (those cache misses were a sixth of a forward at 100k Gaussians).
+    let splats: Vec<Splat2d<T>> = order.par_iter().map(|&(_, vi)| splats[vi as usize]).collect();
+    let rects: Vec<[u32; 4]> = order.par_iter().map(|&(_, vi)| rects[vi as usize]).collect();
+    let gauss_of: Vec<u32> = order.par_iter().map(|&(_, vi)| gauss_of[vi as usize]).collect();
+    drop(order);
     // Bucket by tile row (tiles of one row are contiguous in the lists), then bin rows in
     // parallel, each writing only its own slice.
     let mut by_row: Vec<Vec<u32>> = vec![Vec::new(); tiles_y];
-    for &(_, vi) in &order {
-        let r = rects[vi as usize];
+    for (vi, r) in rects.iter().enumerate() {
         if r[0] < r[1] {
             for ty in r[2]..r[3] {
-                by_row[ty as usize].push(vi);
+                by_row[ty as usize].push(vi as u32);
             }
         }
     }
-    drop(order);
     let n_isect = by_row
         .par_iter()
         .map(|list| {
@@ -289,7 +295,7 @@ pub(crate) fn sigma_of<T: Real>(s: &Splat2d<T>, dx: T, dy: T, cdd: T) -> T {
 /// exp(-sigma) for sigma clamped to [0, 87] (outside that range the pair is skipped anyway).
 #[inline(always)]
 pub(crate) fn vis_of<T: Real>(sigma: T) -> T {
-    (-(sigma.max(T::zero()).min(T::c(87.0)))).kexp()
+    (-(sigma.max(T::zero()).min(T::c(87.0)))).kexp_in_range()
 }
 
 /// gsplat's skip test and the 0.999 clamp: `None` when the pair is skipped, else
@@ -314,8 +320,10 @@ pub(crate) fn decide<T: Real>(s: &Splat2d<T>, sigma: T, vis: T) -> Option<(T, bo
 /// ellipse fail the sigma test by construction; lanes outside the image are masked.
 pub(crate) const LANES: usize = 8;
 
-/// Forward state of one block of pixels.
+/// Forward state of one block of pixels. `repr(C, align(32))` puts every lane array of an
+/// `f32` block on a 32-byte boundary, which the AVX2 step's volatile loads need.
 #[derive(Clone, Copy)]
+#[repr(C, align(32))]
 struct FwdBlock<T> {
     r: [T; LANES],
     g: [T; LANES],
@@ -360,89 +368,55 @@ fn tile_rect(
     (x0, (x0 + ts).min(w), y0, (y0 + ts).min(h))
 }
 
-/// Column spans of `LANES` consecutive rows `py0 + k` of one splat, computed together in a lane
-/// loop (the square roots and divisions of the exact ellipse span vectorise across rows).
-/// Returns inclusive `[lo, hi]` columns per row as integer-valued floats, clipped to the tile and
-/// the splat's box and widened by one pixel for rounding; `lo > hi` when the row misses the ellipse.
-#[inline(always)]
-fn span_rows<T: Real>(
-    s: &Splat2d<T>,
-    py0: usize,
-    x0: usize,
-    x1: usize,
-    ks: &[T; LANES],
-) -> ([T; LANES], [T; LANES]) {
-    let half = T::c(0.5);
-    let two = T::c(2.0);
-    let lo_lim = T::c(s.x0.max(x0 as i32) as f64);
-    let hi_lim = T::c(s.x1.min(x1 as i32 - 1) as f64);
-    let (clo, chi) = (lo_lim - two, hi_lim + two);
-    let base = T::c(py0 as f64) + half;
-    // Float selects only (no float-to-int casts), so the loop vectorises.
-    let mut lo = [T::zero(); LANES];
-    let mut hi = [T::zero(); LANES];
-    for k in 0..LANES {
-        let dy = s.my - (base + ks[k]);
-        let qb = s.b * dy;
-        let qc = half * s.c * dy * dy - s.sigma_cut;
-        let disc = qb * qb - two * s.a * qc;
-        let sq = (if disc > T::zero() { disc } else { T::zero() }).sqrt();
-        let dx_lo = (-qb - sq) / s.a;
-        let dx_hi = (-qb + sq) / s.a;
-        let l = s.mx - half - dx_hi;
-        let l = if l < clo {
-            clo
-        } else if l > chi {
-            chi
-        } else {
-            l
-        };
-        let l = l.ceil() - T::one();
-        let l = if l < lo_lim { lo_lim } else { l };
-        let h = s.mx - half - dx_lo;
-        let h = if h < clo {
-            clo
-        } else if h > chi {
-            chi
-        } else {
-            h
-        };
-        let h = h.floor() + T::one();
-        let h = if h > hi_lim { hi_lim } else { h };
-        let miss = disc < T::zero();
-        lo[k] = if miss { T::one() } else { l };
-        hi[k] = if miss { T::zero() } else { h };
-    }
-    (lo, hi)
+/// Pixel-centre coordinates of one tile, computed once per tile instead of once per
+/// (splat, block): `cols[blk][k]` is the centre `x0 + blk * LANES + k + 0.5` of lane `k` of block
+/// `blk` and `rows[py - y0]` that of row `py`, with the same float operations as before the
+/// hoisting (`(column + 0.5) + k`), so every sigma keeps its bits.
+struct TileCentres<T> {
+    cols: Vec<[T; LANES]>,
+    rows: Vec<T>,
 }
 
-/// Calls `f(py, blk, dy, c*dy*dy)` for every block of the tile (columns `[x0, x1)`) that the
-/// splat's ellipse touches in rows `[sy0, sy1)`, rows in order.
+impl<T: Real> TileCentres<T> {
+    fn new((x0, _, y0, y1): (usize, usize, usize, usize), bpr: usize) -> Self {
+        let half = T::c(0.5);
+        let ks = lane_offsets::<T>();
+        TileCentres {
+            cols: (0..bpr)
+                .map(|blk| {
+                    let base = T::c((x0 + blk * LANES) as f64) + half;
+                    std::array::from_fn(|k| base + ks[k])
+                })
+                .collect(),
+            rows: (y0..y1).map(|py| T::c(py as f64) + half).collect(),
+        }
+    }
+}
+
+/// Calls `f(py, blk, dy, c*dy*dy)` for every block of the tile `(x0, x1, y0, y1)` that the
+/// splat's pixel box meets, rows in order. The box is the ellipse's bounding box; its corner
+/// lanes fail the sigma test in the kernels, so walking the box instead of the exact ellipse
+/// span changes no pixel, and it costs no square roots, divisions or float-to-int conversions
+/// per row (measured faster: docs/BENCHMARKS.md, 2026-12-21).
 #[inline(always)]
 fn for_each_block<T: Real>(
     s: &Splat2d<T>,
-    (x0, x1, sy0, sy1): (usize, usize, usize, usize),
-    ks: &[T; LANES],
+    (x0, x1, y0, y1): (usize, usize, usize, usize),
+    rows: &[T],
     mut f: impl FnMut(usize, usize, T, T),
 ) {
-    let half = T::c(0.5);
-    let mut py0 = sy0;
-    while py0 < sy1 {
-        let (lo, hi) = span_rows(s, py0, x0, x1, ks);
-        for (k, py) in (py0..sy1.min(py0 + LANES)).enumerate() {
-            if lo[k] > hi[k] {
-                continue;
-            }
-            // Both are small non-negative integers here (clamped to the tile in span_rows).
-            let (lo, hi) = (lo[k].to_i32_sat() as usize, hi[k].to_i32_sat() as usize);
-            let (b0, b1) = ((lo - x0) / LANES, (hi + 1 - x0).div_ceil(LANES));
-            let dy = s.my - (T::c(py as f64) + half);
-            let cdd = s.c * dy * dy;
-            for blk in b0..b1 {
-                f(py, blk, dy, cdd);
-            }
+    let (sy0, sy1) = ((s.y0.max(0) as usize).max(y0), ((s.y1 + 1).max(0) as usize).min(y1));
+    let (lo, hi) = (s.x0.max(x0 as i32), s.x1.min(x1 as i32 - 1));
+    if lo > hi {
+        return;
+    }
+    let (b0, b1) = ((lo as usize - x0) / LANES, (hi as usize - x0) / LANES + 1);
+    for py in sy0..sy1 {
+        let dy = s.my - rows[py - y0];
+        let cdd = s.c * dy * dy;
+        for blk in b0..b1 {
+            f(py, blk, dy, cdd);
         }
-        py0 += LANES;
     }
 }
 
@@ -466,21 +440,20 @@ fn any_pass<T: Real>(s: &Splat2d<T>, sig: &[T; LANES], vis: &[T; LANES]) -> bool
     any
 }
 
-/// sigma and exp(-sigma) of one splat over a block whose first pixel centre is at column
-/// `base` (= column + 0.5); also returns dx.
+/// sigma and exp(-sigma) of one splat over a block whose lane centres are `cols`; also
+/// returns dx.
 #[inline(always)]
 fn eval_block<T: Real>(
     s: &Splat2d<T>,
-    base: T,
+    cols: &[T; LANES],
     dy: T,
     cdd: T,
-    ks: &[T; LANES],
 ) -> ([T; LANES], [T; LANES], [T; LANES]) {
     let mut dx = [T::zero(); LANES];
     let mut sig = [T::zero(); LANES];
     let mut vis = [T::zero(); LANES];
     for k in 0..LANES {
-        dx[k] = s.mx - (base + ks[k]);
+        dx[k] = s.mx - cols[k];
         sig[k] = sigma_of(s, dx[k], dy, cdd);
         vis[k] = vis_of(sig[k]);
     }
@@ -581,23 +554,19 @@ fn forward_tile<T: Real>(
         .collect();
     let n_px = tw * th;
     let mut n_done = 0usize;
-    let ks = lane_offsets::<T>();
-    let half = T::c(0.5);
+    let centres = TileCentres::new((x0, x1, y0, y1), bpr);
     for (li, s) in seg.iter().enumerate() {
-        let sy0 = (s.y0 as usize).max(y0);
-        let sy1 = ((s.y1 + 1) as usize).min(y1);
         for_each_block(
             s,
-            (x0, x1, sy0, sy1),
-            &ks,
+            (x0, x1, y0, y1),
+            &centres.rows,
             #[inline(always)]
             |py, blk, dy, cdd| {
                 let bi = (py - y0) * bpr + blk;
                 if blocks[bi].n_live == 0 {
                     return;
                 }
-                let base = T::c((x0 + blk * LANES) as f64) + half;
-                let (_, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                let (_, sig, vis) = eval_block(s, &centres.cols[blk], dy, cdd);
                 n_done += composite(s, &sig, &vis, li as u32 + 1, &mut blocks[bi]) as usize;
             },
         );
@@ -645,6 +614,47 @@ fn forward_tile_dispatch<T: Real>(
         }
     }
     forward_tile_best(seg, rect, bpr)
+}
+
+/// The forward tile kernel alone (`nemosplat bench render`'s last table): one 16x16 tile that
+/// `n` faint splats cover completely, so every 8-pixel block of every splat is evaluated and
+/// composited (opacity 0.01: no pixel reaches the transmittance stop within a few hundred;
+/// corner lanes fail the sigma test as in a real tile). Returns the blocks of one call and the
+/// median seconds of `repeats` calls.
+pub(crate) fn time_tile_kernel(n: usize, repeats: usize) -> (usize, f64) {
+    let ts = 16;
+    let bpr = ts / LANES;
+    let thr = ALPHA_THRESHOLD as f32;
+    let seg: Vec<Splat2d<f32>> = (0..n)
+        .map(|i| {
+            let f = i as f32 / n.max(1) as f32;
+            let opac = 0.01f32;
+            Splat2d {
+                mx: 7.0 + f,
+                my: 8.5 - f,
+                a: 0.02 + 0.01 * f,
+                b: 0.005,
+                c: 0.03,
+                opac,
+                col: [0.2 + 0.5 * f, 0.4, 0.6 - 0.3 * f],
+                z: 1.0 + f,
+                sigma_cut: (opac / thr).ln() + 1e-2,
+                x0: 0,
+                x1: 15,
+                y0: 0,
+                y1: 15,
+            }
+        })
+        .collect();
+    let mut secs = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let t = std::time::Instant::now();
+        let blocks = forward_tile_dispatch(&seg, (0, ts, 0, ts), bpr);
+        secs.push(t.elapsed().as_secs_f64());
+        std::hint::black_box(blocks);
+    }
+    secs.sort_by(|a, b| a.total_cmp(b));
+    (n * ts * bpr, secs[secs.len() / 2])
 }
 
 /// Composites every tile front to back, in parallel over tile rows, each writing its own band
@@ -998,15 +1008,12 @@ fn backward_tile<T: Real>(
                     - (background[0] * vc[0] + background[1] * vc[1] + background[2] * vc[2]));
         }
     }
-    let half = T::c(0.5);
-    let ks = lane_offsets::<T>();
+    let centres = TileCentres::new((x0, x1, y0, y1), bpr);
     #[allow(clippy::type_complexity)]
     let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> =
         Vec::with_capacity(th * bpr);
     for li in (0..max_last as usize).rev() {
         let s = &seg[li];
-        let sy0 = (s.y0 as usize).max(y0);
-        let sy1 = ((s.y1 + 1) as usize).min(y1);
         let mut lg = LaneGrad {
             col: [[zero; LANES]; 4],
             opac: [zero; LANES],
@@ -1017,16 +1024,15 @@ fn backward_tile<T: Real>(
         work.clear();
         for_each_block(
             s,
-            (x0, x1, sy0, sy1),
-            &ks,
+            (x0, x1, y0, y1),
+            &centres.rows,
             #[inline(always)]
             |py, blk, dy, cdd| {
                 let bi = (py - y0) * bpr + blk;
                 if li as u32 >= blocks[bi].max_last {
                     return;
                 }
-                let base = T::c((x0 + blk * LANES) as f64) + half;
-                let (dx, sig, vis) = eval_block(s, base, dy, cdd, &ks);
+                let (dx, sig, vis) = eval_block(s, &centres.cols[blk], dy, cdd);
                 if any_pass(s, &sig, &vis) {
                     work.push((bi, dy, dx, sig, vis));
                 }

@@ -14,6 +14,11 @@ pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std:
     /// the correctly rounded value, see the tests) so the hot loops need no libm call, whose
     /// caller-saved register spills cost more than the arithmetic; for `f64` the standard `exp`.
     fn kexp(self) -> Self;
+    /// [`Real::kexp`] of an argument the caller has already put in `[-87, 0]` (the same bits:
+    /// the `f32` polynomial skips its own clamp, two operations off the kernels' longest chain).
+    fn kexp_in_range(self) -> Self {
+        self.kexp()
+    }
     /// Saturating conversion to `i32` (Rust's `as`), which vectorises, unlike `to_i32()`.
     fn to_i32_sat(self) -> i32;
     /// `floor` as an integer, for values already clamped to a small range.
@@ -43,7 +48,12 @@ pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std:
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     // Branch-free so that loops over it vectorise; exp(-87) ~ 1.6e-38 is still a normal float.
-    let x = x.clamp(-87.0, 88.0);
+    exp_f32_in_range(x.clamp(-87.0, 88.0))
+}
+
+/// [`exp_f32`] for `x` in `[-87, 88]` (outside it the scale's exponent bits wrap).
+#[inline(always)]
+pub fn exp_f32_in_range(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
@@ -77,6 +87,10 @@ impl Real for f32 {
     #[inline(always)]
     fn kexp(self) -> Self {
         exp_f32(self)
+    }
+    #[inline(always)]
+    fn kexp_in_range(self) -> Self {
+        exp_f32_in_range(self)
     }
     #[inline(always)]
     fn to_i32_sat(self) -> i32 {

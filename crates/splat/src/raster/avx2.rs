@@ -49,6 +49,30 @@ unsafe fn load(v: &[f32; LANES]) -> __m256 {
     unsafe { _mm256_loadu_ps(v.as_ptr()) }
 }
 
+/// A load of a lane array that the step then overwrites with a blend of it (`t`, `med`,
+/// `last`). Through a plain load LLVM turns `store(blend(load(p), x), p)` into a masked store
+/// (`vmaskmovps` with AVX2, `vmovups {k}` with AVX-512), and the next splat's load of the same
+/// block cannot be forwarded from a masked store: on the Zen 4 that tripled the cost of a
+/// block (127 against ~45 cycles, `kernel` microbenchmark in BENCHMARKS.md). A volatile load
+/// is an ordinary load that LLVM may not merge into the store.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn load_kept(v: &[f32; LANES]) -> __m256 {
+    debug_assert!(v.as_ptr().cast::<__m256>().is_aligned(), "lane array not 32-byte aligned");
+    // SAFETY: `v` holds exactly 8 floats and is 32-byte aligned (a field of the
+    // `repr(C, align(32))` FwdBlock at a multiple of 32 bytes).
+    unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256>()) }
+}
+
+/// [`load_kept`] for integer lanes.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn load_kept_u(v: &[u32; LANES]) -> __m256i {
+    debug_assert!(v.as_ptr().cast::<__m256i>().is_aligned(), "lane array not 32-byte aligned");
+    // SAFETY: as in `load_kept`.
+    unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256i>()) }
+}
+
 #[inline]
 #[target_feature(enable = "avx2")]
 unsafe fn store(v: &mut [f32; LANES], x: __m256) {
@@ -98,7 +122,7 @@ unsafe fn composite_avx2(
                 _mm256_cmp_ps::<_CMP_GE_OQ>(alpha, _mm256_set1_ps(ALPHA_THRESHOLD as f32)),
             ),
         );
-        let t0 = load(&o.t);
+        let t0 = load_kept(&o.t);
         let next_t = _mm256_mul_ps(t0, _mm256_sub_ps(one, alpha));
         let stop = _mm256_and_ps(
             pass,
@@ -122,7 +146,7 @@ unsafe fn composite_avx2(
                 _mm256_cmp_ps::<_CMP_LE_OQ>(next_t, half),
             ),
         );
-        let med = _mm256_blendv_ps(load(&o.med), _mm256_set1_ps(s.z), crosses);
+        let med = _mm256_blendv_ps(load_kept(&o.med), _mm256_set1_ps(s.z), crosses);
         store(&mut o.med, med);
         store(&mut o.t, _mm256_blendv_ps(t0, next_t, contrib));
         let stop_i = _mm256_castps_si256(stop);
@@ -133,7 +157,8 @@ unsafe fn composite_avx2(
         // contrib lanes are -1: subtracting adds one.
         let n_contrib = _mm256_sub_epi32(load_u(&o.n_contrib), contrib_i);
         store_u(&mut o.n_contrib, n_contrib);
-        let last = _mm256_blendv_epi8(load_u(&o.last), _mm256_set1_epi32(li1 as i32), contrib_i);
+        let last =
+            _mm256_blendv_epi8(load_kept_u(&o.last), _mm256_set1_epi32(li1 as i32), contrib_i);
         store_u(&mut o.last, last);
         let stops = _mm256_movemask_ps(stop).count_ones();
         o.n_live -= stops;
