@@ -194,14 +194,23 @@ pub(crate) fn bin_tiles<T: Real>(
 ) -> TileBins<T> {
     let tiles_x = width.div_ceil(tile_size);
     let tiles_y = height.div_ceil(tile_size);
-    let gauss_of: Vec<u32> = proj
+    // One global sort of the visible Gaussians by (depth, index): z >= near > 0, so the f64 bit
+    // pattern orders like the value, and the index breaks exact ties as CUB's stable radix sort
+    // does. Everything below visits splats in this order, so every tile list comes out sorted.
+    let mut order: Vec<(u64, u32)> = proj
         .iter()
         .enumerate()
         .filter(|(_, p)| p.visible())
-        .map(|(i, _)| i as u32)
+        .map(|(i, p)| (p.depth.f64().to_bits(), i as u32))
         .collect();
+    order.par_sort_unstable();
+    let gauss_of: Vec<u32> = order.iter().map(|&(_, gi)| gi).collect();
+    drop(order);
     let thr = T::c(ALPHA_THRESHOLD);
-    // Packed splats (in Gaussian order) and their tile rectangles [tx0, tx1) x [ty0, ty1).
+    // Packed splats and their tile rectangles [tx0, tx1) x [ty0, ty1), front to back: the row
+    // lists below and the row workers' per-tile lists then read them in order instead of
+    // gathering by depth across the whole array (those cache misses were a sixth of a forward
+    // at 100k Gaussians), and no second, unsorted copy is ever held.
     let (splats, rects): (Vec<Splat2d<T>>, Vec<[u32; 4]>) = gauss_of
         .par_iter()
         .with_min_len(1024)
@@ -238,22 +247,6 @@ pub(crate) fn bin_tiles<T: Real>(
             (s, rect)
         })
         .unzip();
-    // One global sort by (depth, index): z >= near > 0, so the f64 bit pattern orders like the
-    // value, and the index breaks exact ties as CUB's stable radix sort does. Everything below
-    // visits splats in this order, so every tile list comes out sorted.
-    let mut order: Vec<(u64, u32)> = splats
-        .iter()
-        .enumerate()
-        .map(|(vi, s)| (s.z.f64().to_bits(), vi as u32))
-        .collect();
-    order.par_sort_unstable();
-    // The packed arrays in that order, so that the row lists below and the row workers'
-    // per-tile lists read them front to back instead of gathering by depth across the whole
-    // array (those cache misses were a sixth of a forward at 100k Gaussians).
-    let splats: Vec<Splat2d<T>> = order.par_iter().map(|&(_, vi)| splats[vi as usize]).collect();
-    let rects: Vec<[u32; 4]> = order.par_iter().map(|&(_, vi)| rects[vi as usize]).collect();
-    let gauss_of: Vec<u32> = order.par_iter().map(|&(_, vi)| gauss_of[vi as usize]).collect();
-    drop(order);
     // Bucket by tile row (tiles of one row are contiguous in the lists), then bin rows in
     // parallel, each writing only its own slice.
     let mut by_row: Vec<Vec<u32>> = vec![Vec::new(); tiles_y];
