@@ -398,7 +398,10 @@ fn for_each_block<T: Real>(
     rows: &[T],
     mut f: impl FnMut(usize, usize, T, T),
 ) {
-    let (sy0, sy1) = ((s.y0.max(0) as usize).max(y0), ((s.y1 + 1).max(0) as usize).min(y1));
+    let (sy0, sy1) = (
+        (s.y0.max(0) as usize).max(y0),
+        ((s.y1 + 1).max(0) as usize).min(y1),
+    );
     let (lo, hi) = (s.x0.max(x0 as i32), s.x1.min(x1 as i32 - 1));
     if lo > hi {
         return;

@@ -58,7 +58,10 @@ unsafe fn load(v: &[f32; LANES]) -> __m256 {
 #[inline]
 #[target_feature(enable = "avx2")]
 unsafe fn load_kept(v: &[f32; LANES]) -> __m256 {
-    debug_assert!(v.as_ptr().cast::<__m256>().is_aligned(), "lane array not 32-byte aligned");
+    debug_assert!(
+        v.as_ptr().cast::<__m256>().is_aligned(),
+        "lane array not 32-byte aligned"
+    );
     // SAFETY: `v` holds exactly 8 floats and is 32-byte aligned (a field of the
     // `repr(C, align(32))` FwdBlock at a multiple of 32 bytes).
     unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256>()) }
@@ -68,7 +71,10 @@ unsafe fn load_kept(v: &[f32; LANES]) -> __m256 {
 #[inline]
 #[target_feature(enable = "avx2")]
 unsafe fn load_kept_u(v: &[u32; LANES]) -> __m256i {
-    debug_assert!(v.as_ptr().cast::<__m256i>().is_aligned(), "lane array not 32-byte aligned");
+    debug_assert!(
+        v.as_ptr().cast::<__m256i>().is_aligned(),
+        "lane array not 32-byte aligned"
+    );
     // SAFETY: as in `load_kept`.
     unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256i>()) }
 }
@@ -157,8 +163,11 @@ unsafe fn composite_avx2(
         // contrib lanes are -1: subtracting adds one.
         let n_contrib = _mm256_sub_epi32(load_u(&o.n_contrib), contrib_i);
         store_u(&mut o.n_contrib, n_contrib);
-        let last =
-            _mm256_blendv_epi8(load_kept_u(&o.last), _mm256_set1_epi32(li1 as i32), contrib_i);
+        let last = _mm256_blendv_epi8(
+            load_kept_u(&o.last),
+            _mm256_set1_epi32(li1 as i32),
+            contrib_i,
+        );
         store_u(&mut o.last, last);
         let stops = _mm256_movemask_ps(stop).count_ones();
         o.n_live -= stops;
