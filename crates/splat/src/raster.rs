@@ -71,6 +71,27 @@ impl<T> TileBins<T> {
     }
 }
 
+/// How many entries ahead the gathers by depth order ([`RowLists::build`], the packing in
+/// [`bin_tiles`]) prefetch: the entries they read are scattered over the whole array (depth
+/// order is unrelated to screen position), and a miss each was a sixth of a forward.
+const PREFETCH_AHEAD: usize = 16;
+
+/// Hints the CPU to fetch `v[i]` into the cache (nothing when `i` is out of bounds, or off
+/// x86-64). Only a hint: it changes no value.
+#[inline(always)]
+fn prefetch<V>(v: &[V], i: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(x) = v.get(i) {
+        // SAFETY: `x` is a valid reference; a prefetch never faults and writes nothing.
+        #[allow(unsafe_code)]
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                (x as *const V).cast(),
+            );
+        }
+    }
+}
+
 /// Per-thread scratch: the lists of one tile row, one list per tile.
 struct RowLists<T> {
     splats: Vec<Vec<Splat2d<T>>>,
@@ -94,7 +115,12 @@ impl<T: Copy> RowLists<T> {
             self.splats[tx].clear();
             self.ids[tx].clear();
         }
-        for &vi in &bins.by_row[ty] {
+        let row = &bins.by_row[ty];
+        for (i, &vi) in row.iter().enumerate() {
+            if let Some(&ahead) = row.get(i + PREFETCH_AHEAD) {
+                prefetch(&bins.splats, ahead as usize);
+                prefetch(&bins.rects, ahead as usize);
+            }
             let r = bins.rects[vi as usize];
             let sp = bins.splats[vi as usize];
             for tx in r[0] as usize..r[1] as usize {
@@ -211,11 +237,14 @@ pub(crate) fn bin_tiles<T: Real>(
     // lists below and the row workers' per-tile lists then read them in order instead of
     // gathering by depth across the whole array (those cache misses were a sixth of a forward
     // at 100k Gaussians), and no second, unsorted copy is ever held.
-    let (splats, rects): (Vec<Splat2d<T>>, Vec<[u32; 4]>) = gauss_of
-        .par_iter()
+    let (splats, rects): (Vec<Splat2d<T>>, Vec<[u32; 4]>) = (0..gauss_of.len())
+        .into_par_iter()
         .with_min_len(1024)
-        .map(|&gi| {
-            let p = &proj[gi as usize];
+        .map(|i| {
+            if let Some(&ahead) = gauss_of.get(i + PREFETCH_AHEAD) {
+                prefetch(proj, ahead as usize);
+            }
+            let p = &proj[gauss_of[i] as usize];
             let rx = T::c(p.radii[0] as f64);
             let ry = T::c(p.radii[1] as f64);
             let [mx, my] = p.mean2d;
