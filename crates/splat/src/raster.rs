@@ -74,7 +74,7 @@ impl<T> TileBins<T> {
 /// How many entries ahead the gathers by depth order ([`RowLists::build`], the packing in
 /// [`bin_tiles`]) prefetch: the entries they read are scattered over the whole array (depth
 /// order is unrelated to screen position), and a miss each was a sixth of a forward.
-const PREFETCH_AHEAD: usize = 16;
+const PREFETCH_AHEAD: usize = 48;
 
 /// Hints the CPU to fetch `v[i]` into the cache (nothing when `i` is out of bounds, or off
 /// x86-64). Only a hint: it changes no value.
@@ -85,9 +85,11 @@ fn prefetch<V>(v: &[V], i: usize) {
         // SAFETY: `x` is a valid reference; a prefetch never faults and writes nothing.
         #[allow(unsafe_code)]
         unsafe {
-            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                (x as *const V).cast(),
-            );
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let p = (x as *const V).cast::<i8>();
+            // Both ends: an element of 56-60 bytes often straddles two cache lines.
+            _mm_prefetch::<{ _MM_HINT_T0 }>(p);
+            _mm_prefetch::<{ _MM_HINT_T0 }>(p.wrapping_add(std::mem::size_of::<V>() - 1));
         }
     }
 }
