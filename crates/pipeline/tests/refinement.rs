@@ -196,6 +196,52 @@ fn ssim_matches_the_metrics_crate_and_blur_is_self_adjoint() {
     assert!((l - r).abs() < 1e-12, "{l} vs {r}");
 }
 
+/// The separable blur's definition, pixel by pixel: the 11 taps of the normalised sigma-1.5
+/// window, in order from zero, first along rows (taps outside the row skipped), then along
+/// columns the same way.
+fn blur_by_definition(x: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let mut k = [0f64; 11];
+    for (i, v) in k.iter_mut().enumerate() {
+        let d = i as f64 - 5.0;
+        *v = (-d * d / (2.0 * 1.5 * 1.5)).exp();
+    }
+    let sum: f64 = k.iter().sum();
+    let k = k.map(|v| (v / sum) as f32);
+    let pass = |src: &[f32], along_rows: bool| -> Vec<f32> {
+        let mut out = vec![0f32; w * h];
+        for yy in 0..h {
+            for xx in 0..w {
+                let mut s = 0f32;
+                for (t, &kv) in k.iter().enumerate() {
+                    let (xi, yi) = if along_rows {
+                        (xx as isize + t as isize - 5, yy as isize)
+                    } else {
+                        (xx as isize, yy as isize + t as isize - 5)
+                    };
+                    if xi >= 0 && (xi as usize) < w && yi >= 0 && (yi as usize) < h {
+                        s += kv * src[yi as usize * w + xi as usize];
+                    }
+                }
+                out[yy * w + xx] = s;
+            }
+        }
+        out
+    };
+    pass(&pass(x, true), false)
+}
+
+#[test]
+fn blur_gives_the_bits_of_its_definition_at_every_width() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    for (w, h) in [(1, 3), (7, 5), (10, 4), (11, 11), (12, 6), (37, 9)] {
+        let x: Vec<f32> = (0..w * h).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let fast = blur(&x, w, h);
+        let slow = blur_by_definition(&x, w, h);
+        let bits = |v: &[f32]| v.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&fast), bits(&slow), "blur at {w}x{h} differs from its definition");
+    }
+}
+
 #[test]
 fn medium_field_gradients_match_finite_differences() {
     let (w, h) = (11, 7);

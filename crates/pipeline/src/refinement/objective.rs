@@ -49,15 +49,27 @@ pub fn blur<T: Real>(x: &[T], w: usize, h: usize) -> Vec<T> {
     let k = window::<T>();
     let mut tmp = vec![T::zero(); w * h];
     tmp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (xx, o) in row.iter_mut().enumerate() {
+        let src = &x[y * w..(y + 1) * w];
+        // Columns whose 11 taps are all inside the row: tap by tap over the whole run, so the
+        // loop vectorises across columns; each output still adds its taps in order from zero,
+        // as the per-pixel loop below does, so the bits are the same.
+        let (lo, hi) = (5.min(w), w.saturating_sub(5).max(5.min(w)));
+        for (t, &kv) in k.iter().enumerate().filter(|_| lo < hi) {
+            let taps = &src[lo + t - 5..hi + t - 5];
+            for (o, &v) in row[lo..hi].iter_mut().zip(taps) {
+                *o = *o + kv * v;
+            }
+        }
+        let border = (0..lo).chain(hi..w);
+        for xx in border {
             let mut s = T::zero();
             for (t, &kv) in k.iter().enumerate() {
                 let xi = xx as isize + t as isize - 5;
                 if xi >= 0 && (xi as usize) < w {
-                    s = s + kv * x[y * w + xi as usize];
+                    s = s + kv * src[xi as usize];
                 }
             }
-            *o = s;
+            row[xx] = s;
         }
     });
     let mut out = vec![T::zero(); w * h];
