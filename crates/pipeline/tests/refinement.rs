@@ -238,7 +238,11 @@ fn blur_gives_the_bits_of_its_definition_at_every_width() {
         let fast = blur(&x, w, h);
         let slow = blur_by_definition(&x, w, h);
         let bits = |v: &[f32]| v.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&fast), bits(&slow), "blur at {w}x{h} differs from its definition");
+        assert_eq!(
+            bits(&fast),
+            bits(&slow),
+            "blur at {w}x{h} differs from its definition"
+        );
     }
 }
 
