@@ -212,12 +212,16 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             r.gaussians, r.width, r.height, p[0], p[1], p[2], p[3]
         );
     }
+    let kernel_calls = a.repeats.max(5);
+    let (ns, blocks) = nemosplat_splat::bench::tile_kernel_ns_per_block(kernel_calls);
     println!();
     println!(
-        "Tile kernel alone (one 16x16 tile covered by 500 splats, 16,000 blocks a call, one thread): {:.2} ns per 8-pixel block at {:?} (median of {} calls)",
-        nemosplat_splat::bench::tile_kernel_ns_per_block(a.repeats.max(5)),
+        "Tile kernel alone (one 16x16 tile covered by {} splats, {} blocks a call, one thread): {:.2} ns per 8-pixel block at {:?} (median of {} calls)",
+        nemosplat_splat::bench::TILE_KERNEL_SPLATS,
+        blocks,
+        ns,
         nemosplat_splat::simd::level(),
-        a.repeats.max(5)
+        kernel_calls
     );
     if let Some(hwm) = alloc::rss_high_water() {
         println!();

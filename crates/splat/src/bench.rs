@@ -170,10 +170,14 @@ pub fn measure(n: usize, w: usize, h: usize, repeats: usize, meter: &dyn PeakMet
     })
 }
 
+/// Splats over the tile of [`tile_kernel_ns_per_block`].
+pub const TILE_KERNEL_SPLATS: usize = 500;
+
 /// The forward tile kernel alone: nanoseconds per evaluated 8-pixel block (sigma, exp and
-/// compositing) at the current SIMD level, median of `repeats` calls over one fully covered
-/// tile (see `raster::time_tile_kernel`).
-pub fn tile_kernel_ns_per_block(repeats: usize) -> f64 {
-    let (blocks, secs) = crate::raster::time_tile_kernel(500, repeats);
-    secs * 1e9 / blocks as f64
+/// compositing) at the current SIMD level, median of `repeats` calls over one 16x16 tile that
+/// [`TILE_KERNEL_SPLATS`] splats cover (see `raster::time_tile_kernel`), and the blocks of one
+/// call.
+pub fn tile_kernel_ns_per_block(repeats: usize) -> (f64, usize) {
+    let (blocks, secs) = crate::raster::time_tile_kernel(TILE_KERNEL_SPLATS, repeats);
+    (secs * 1e9 / blocks as f64, blocks)
 }

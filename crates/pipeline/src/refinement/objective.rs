@@ -53,15 +53,17 @@ pub fn blur<T: Real>(x: &[T], w: usize, h: usize) -> Vec<T> {
         // Columns whose 11 taps are all inside the row: tap by tap over the whole run, so the
         // loop vectorises across columns; each output still adds its taps in order from zero,
         // as the per-pixel loop below does, so the bits are the same.
-        let (lo, hi) = (5.min(w), w.saturating_sub(5).max(5.min(w)));
-        for (t, &kv) in k.iter().enumerate().filter(|_| lo < hi) {
-            let taps = &src[lo + t - 5..hi + t - 5];
-            for (o, &v) in row[lo..hi].iter_mut().zip(taps) {
-                *o = *o + kv * v;
+        let lo = 5.min(w);
+        let hi = w.saturating_sub(5).max(lo);
+        if lo < hi {
+            for (t, &kv) in k.iter().enumerate() {
+                let taps = &src[lo + t - 5..hi + t - 5];
+                for (o, &v) in row[lo..hi].iter_mut().zip(taps) {
+                    *o = *o + kv * v;
+                }
             }
         }
-        let border = (0..lo).chain(hi..w);
-        for xx in border {
+        for xx in (0..lo).chain(hi..w) {
             let mut s = T::zero();
             for (t, &kv) in k.iter().enumerate() {
                 let xi = xx as isize + t as isize - 5;

@@ -49,34 +49,28 @@ unsafe fn load(v: &[f32; LANES]) -> __m256 {
     unsafe { _mm256_loadu_ps(v.as_ptr()) }
 }
 
-/// A load of a lane array that the step then overwrites with a blend of it (`t`, `med`,
-/// `last`). Through a plain load LLVM turns `store(blend(load(p), x), p)` into a masked store
-/// (`vmaskmovps` with AVX2, `vmovups {k}` with AVX-512), and the next splat's load of the same
-/// block cannot be forwarded from a masked store: on the Zen 4 that tripled the cost of a
-/// block (127 against ~45 cycles, `kernel` microbenchmark in BENCHMARKS.md). A volatile load
-/// is an ordinary load that LLVM may not merge into the store.
+/// A load of a lane array (`[f32; 8]` as `__m256`, `[u32; 8]` as `__m256i`) that the step then
+/// overwrites with a blend of it (`t`, `med`, `last`). Through a plain load LLVM turns
+/// `store(blend(load(p), x), p)` into a masked store (`vmaskmovps` with AVX2, `vmovups {k}`
+/// with AVX-512); on the Zen 4 a microbenchmark that revisits blocks soon after their store
+/// took 127 cycles a block with them against 67 without (docs/BENCHMARKS.md, 2026-12-21). A
+/// volatile load is an ordinary load that LLVM may not merge into the store.
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn load_kept(v: &[f32; LANES]) -> __m256 {
+unsafe fn load_kept<E, V>(v: &[E; LANES]) -> V {
+    const {
+        assert!(
+            std::mem::size_of::<[E; LANES]>() == std::mem::size_of::<V>(),
+            "load_kept: the lane array and the vector differ in size"
+        )
+    };
     debug_assert!(
-        v.as_ptr().cast::<__m256>().is_aligned(),
-        "lane array not 32-byte aligned"
+        v.as_ptr().cast::<V>().is_aligned(),
+        "lane array not aligned for its vector"
     );
-    // SAFETY: `v` holds exactly 8 floats and is 32-byte aligned (a field of the
-    // `repr(C, align(32))` FwdBlock at a multiple of 32 bytes).
-    unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256>()) }
-}
-
-/// [`load_kept`] for integer lanes.
-#[inline]
-#[target_feature(enable = "avx2")]
-unsafe fn load_kept_u(v: &[u32; LANES]) -> __m256i {
-    debug_assert!(
-        v.as_ptr().cast::<__m256i>().is_aligned(),
-        "lane array not 32-byte aligned"
-    );
-    // SAFETY: as in `load_kept`.
-    unsafe { std::ptr::read_volatile(v.as_ptr().cast::<__m256i>()) }
+    // SAFETY: `v` has exactly the vector's size (checked above) and is aligned for it (a field
+    // of the `repr(C, align(32))` FwdBlock at a multiple of 32 bytes).
+    unsafe { std::ptr::read_volatile(v.as_ptr().cast::<V>()) }
 }
 
 #[inline]
@@ -163,11 +157,7 @@ unsafe fn composite_avx2(
         // contrib lanes are -1: subtracting adds one.
         let n_contrib = _mm256_sub_epi32(load_u(&o.n_contrib), contrib_i);
         store_u(&mut o.n_contrib, n_contrib);
-        let last = _mm256_blendv_epi8(
-            load_kept_u(&o.last),
-            _mm256_set1_epi32(li1 as i32),
-            contrib_i,
-        );
+        let last = _mm256_blendv_epi8(load_kept(&o.last), _mm256_set1_epi32(li1 as i32), contrib_i);
         store_u(&mut o.last, last);
         let stops = _mm256_movemask_ps(stop).count_ones();
         o.n_live -= stops;
