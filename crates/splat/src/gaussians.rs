@@ -82,9 +82,11 @@ impl<T: Real> Gaussians<T> {
             ("opacity_logits", &self.opacity_logits),
             ("sh", &self.sh),
         ] {
-            // Branch-free scan (vectorises); locate the offender only when there is one.
+            // Branch-free scan (vectorises), on every core (a render validates its Gaussians,
+            // 236 MB for 1M at degree 3); locate the offender only when there is one.
+            use rayon::prelude::*;
             let all_finite = v
-                .chunks(4096)
+                .par_chunks(1 << 16)
                 .all(|c| c.iter().fold(true, |ok, x| ok & x.is_finite()));
             if all_finite {
                 continue;

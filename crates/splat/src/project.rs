@@ -4,11 +4,14 @@
 
 use crate::camera::Camera;
 use crate::error::{Result, SplatError};
-use crate::gaussians::{sigmoid, Gaussians};
+use crate::gaussians::Gaussians;
 use crate::quat;
 use crate::scalar::{invert4, matmul3, matvec3, transpose3, Mat3, Mat4, Real};
 use crate::sh::{sh_to_color, sh_to_color_backward};
+use crate::simd::multiversion;
 use serde::{Deserialize, Serialize};
+
+mod lanes;
 
 /// How opacity is treated for small footprints (gsplat `rasterize_mode`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -222,10 +225,12 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
     ];
     let (qn, qnorm) = quat::normalize(q);
     let rot = quat::rotmat_from_unit_wxyz(qn);
+    // `kexp` / `kln` (inlined polynomials for f32) rather than libm: the lane copy of this
+    // function (`lanes`) must evaluate the same functions, and a libm call does not vectorise.
     let scale = [
-        g.log_scales[3 * i].exp(),
-        g.log_scales[3 * i + 1].exp(),
-        g.log_scales[3 * i + 2].exp(),
+        g.log_scales[3 * i].kexp(),
+        g.log_scales[3 * i + 1].kexp(),
+        g.log_scales[3 * i + 2].kexp(),
     ];
     let mut m = rot;
     for r in m.iter_mut() {
@@ -249,7 +254,7 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         cov2: [zero; 3],
         det: zero,
         det_orig: zero,
-        opacity: sigmoid(g.opacity_logits[i]),
+        opacity: T::one() / (T::one() + (-g.opacity_logits[i]).kexp()),
         proj: Projected::default(),
         dir: [zero; 3],
     };
@@ -294,7 +299,7 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         f.proj.cull = CullReason::Opacity;
         return f;
     }
-    let extend = T::c(3.33).min((T::c(2.0) * (oeff / thr).ln()).sqrt());
+    let extend = T::c(3.33).min((T::c(2.0) * (oeff / thr).kln()).sqrt());
     let rad_x = (extend * a.sqrt()).ceil();
     let rad_y = (extend * c.sqrt()).ceil();
     if rad_x <= cc.radius_clip && rad_y <= cc.radius_clip {
@@ -357,8 +362,12 @@ fn mat23_mul33<T: Real>(j: &[[T; 3]; 2], s: &Mat3<T>) -> [[T; 3]; 2] {
     out
 }
 
-/// Projects every Gaussian (parallel over Gaussians).
-pub(crate) fn project_all<T: Real>(g: &Gaussians<T>, cc: &CamCtx<T>) -> Vec<Projected<T>> {
+/// Projects every Gaussian (parallel over Gaussians): [`forward_one`] one at a time, the
+/// reference of [`project_all`].
+pub(crate) fn project_all_reference<T: Real>(
+    g: &Gaussians<T>,
+    cc: &CamCtx<T>,
+) -> Vec<Projected<T>> {
     use rayon::prelude::*;
     (0..g.len())
         .into_par_iter()
@@ -366,6 +375,43 @@ pub(crate) fn project_all<T: Real>(g: &Gaussians<T>, cc: &CamCtx<T>) -> Vec<Proj
         .map(|i| forward_one(g, i, cc, true).proj)
         .collect()
 }
+
+/// Projects every Gaussian, eight at a time in SIMD lanes ([`lanes`]), parallel over groups:
+/// the bits of [`project_all_reference`] at every SIMD level, several times faster.
+pub(crate) fn project_all<T: Real>(g: &Gaussians<T>, cc: &CamCtx<T>) -> Vec<Projected<T>> {
+    use rayon::prelude::*;
+    let n = g.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let mut out = (0..n.div_ceil(lanes::LANES))
+        .into_par_iter()
+        .with_min_len(1024 / lanes::LANES)
+        .map(|group| project_group_at(g, cc, group))
+        .collect::<Vec<_>>()
+        .into_flattened();
+    out.truncate(n);
+    out
+}
+
+// Capped at AVX2: its AVX-512 copy measured 1.5x slower here (LLVM pairs the eight-lane
+// operations into sixteen-lane ones with a shuffle around each).
+multiversion!(
+    avx2,
+    /// Group `group` of [`project_all`] (its tail lanes repeat the last Gaussian).
+    fn project_group_at<T: Real>(
+        g: &Gaussians<T>,
+        cc: &CamCtx<T>,
+        group: usize,
+    ) -> [Projected<T>; lanes::LANES] {
+        let last = g.len() - 1;
+        let mut idx = [0; lanes::LANES];
+        for (l, i) in idx.iter_mut().enumerate() {
+            *i = (group * lanes::LANES + l).min(last);
+        }
+        lanes::project_group(g, &idx, cc)
+    }
+);
 
 /// Gradient of the loss with respect to one Gaussian's screen-space quantities.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -6,7 +6,7 @@
 use crate::camera::Camera;
 use crate::error::Result;
 use crate::gaussians::Gaussians;
-use crate::project::{project_all, CamCtx, ScreenGrad};
+use crate::project::{project_all_reference, CamCtx, ScreenGrad};
 use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
 use crate::render::{
     fold_cotangents, params_backward, Cotangents, Gradients, Images, Render, RenderSettings,
@@ -88,7 +88,7 @@ pub fn render_reference<T: Real>(
 ) -> Result<Images<T>> {
     gaussians.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
-    let proj = project_all(gaussians, &cc);
+    let proj = project_all_reference(gaussians, &cc);
     let order = sorted_visible(&proj);
     let n = camera.width * camera.height;
     let mut out = Images {
@@ -142,7 +142,7 @@ pub fn render_reference_backward<T: Real>(
 ) -> Result<Gradients<T>> {
     gaussians.validate()?;
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
-    let proj = project_all(gaussians, &cc);
+    let proj = project_all_reference(gaussians, &cc);
     let order = sorted_visible(&proj);
     let (vc, va) = fold_cotangents(fwd, cot)?;
     let mut screen = vec![ScreenGrad::<T>::default(); gaussians.len()];

@@ -19,6 +19,9 @@ pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std:
     fn kexp_in_range(self) -> Self {
         self.kexp()
     }
+    /// Natural logarithm used by the projection: for `f32` the inlined [`ln_f32`] (libm's `logf`
+    /// is a call the projection's lane loops cannot vectorise); for `f64` the standard `ln`.
+    fn kln(self) -> Self;
     /// Saturating conversion to `i32` (Rust's `as`), which vectorises, unlike `to_i32()`.
     fn to_i32_sat(self) -> i32;
     /// `floor` as an integer, for values already clamped to a small range.
@@ -75,6 +78,35 @@ pub fn exp_f32_in_range(x: f32) -> f32 {
     p * scale
 }
 
+/// ln for f32 without a libm call: fdlibm's (musl's former) `logf`, branch-free for positive
+/// normal `x`: x = 2^k m with m in [sqrt(2)/2, sqrt(2)), ln(m) = 2 atanh(f / (2 + f)) by its
+/// odd polynomial, within 1 ulp of the correctly rounded value (see the tests). Zero, negative,
+/// subnormal, infinite and NaN arguments give some value but not the logarithm: the callers only
+/// take it of ratios they know to be at least 1.
+#[inline(always)]
+pub fn ln_f32(x: f32) -> f32 {
+    const LN2_HI: f32 = 6.931_381e-1;
+    const LN2_LO: f32 = 9.058_001e-6;
+    const LG1: f32 = 0.666_666_6;
+    const LG2: f32 = 0.400_009_72;
+    const LG3: f32 = 0.284_987_87;
+    const LG4: f32 = 0.242_790_79;
+    // Move x's mantissa from [1, 2) to [sqrt(2)/2, sqrt(2)) and read k off the exponent bits.
+    let ix = x.to_bits().wrapping_add(0x3f80_0000 - 0x3f35_04f3);
+    let k = (ix >> 23) as i32 - 0x7f;
+    let m = f32::from_bits((ix & 0x007f_ffff) + 0x3f35_04f3);
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let z = s * s;
+    let w = z * z;
+    let t1 = w * (LG2 + w * LG4);
+    let t2 = z * (LG1 + w * LG3);
+    let r = t2 + t1;
+    let hfsq = 0.5 * f * f;
+    let dk = k as f32;
+    s * (hfsq + r) + dk * LN2_LO - hfsq + f + dk * LN2_HI
+}
+
 impl Real for f32 {
     #[inline(always)]
     fn c(x: f64) -> Self {
@@ -91,6 +123,10 @@ impl Real for f32 {
     #[inline(always)]
     fn kexp_in_range(self) -> Self {
         exp_f32_in_range(self)
+    }
+    #[inline(always)]
+    fn kln(self) -> Self {
+        ln_f32(self)
     }
     #[inline(always)]
     fn to_i32_sat(self) -> i32 {
@@ -110,6 +146,10 @@ impl Real for f64 {
     #[inline(always)]
     fn kexp(self) -> Self {
         self.exp()
+    }
+    #[inline(always)]
+    fn kln(self) -> Self {
+        self.ln()
     }
     #[inline(always)]
     fn to_i32_sat(self) -> i32 {
@@ -222,6 +262,29 @@ mod tests {
         assert!(worst <= 2, "exp_f32 is {worst} ulp off");
         assert_eq!(exp_f32(0.0), 1.0, "exp(0)");
         assert!(exp_f32(-100.0) < 2e-38, "underflow clamps to exp(-87)");
+    }
+
+    #[test]
+    fn ln_f32_is_within_one_ulp_of_the_correctly_rounded_value() {
+        let mut worst = 0i64;
+        // Every float in [1, 2) a stride apart, then ratios up to 2^40 (the projection takes
+        // ln of opacity / (1/255), in [1, 255]), and the first binades below 1.
+        let mut check = |x: f32| {
+            let want = (x as f64).ln() as f32;
+            let got = ln_f32(x);
+            worst = worst.max((got.to_bits() as i64 - want.to_bits() as i64).abs());
+        };
+        for b in (1.0f32.to_bits()..2.0f32.to_bits()).step_by(97) {
+            check(f32::from_bits(b));
+        }
+        let mut x = 1e-30f32;
+        while x < 1e12 {
+            check(x);
+            x *= 1.000_37;
+        }
+        assert!(worst <= 1, "ln_f32 is {worst} ulp off");
+        assert_eq!(ln_f32(1.0), 0.0, "ln(1)");
+        assert_eq!(ln_f32(255.0), 255f32.ln(), "ln(255)");
     }
 
     #[test]

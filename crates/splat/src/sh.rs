@@ -78,7 +78,7 @@ impl Arith for f64 {
 }
 
 /// Evaluates the first `(degree+1)^2` bases at the unit direction (x, y, z) into `out`.
-#[inline]
+#[inline(always)]
 pub fn eval_bases<S: Arith>(degree: usize, x: S, y: S, z: S, out: &mut [S; 25]) {
     out[0] = S::k(0.2820947917738781);
     if degree == 0 {
