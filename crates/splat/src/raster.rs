@@ -213,6 +213,27 @@ pub(crate) fn meeting_tiles<T: Real>(
         .collect()
 }
 
+/// The visible Gaussians' indices sorted by (depth, index), built and sorted on every core. For
+/// `f32` the key is one `u64` (the depth's bits over the index: z >= near > 0, so the bits
+/// order like the value, and an `f32` widens to `f64` exactly, so the order is the `f64` one):
+/// half the bytes of the `(u64, u32)` pairs that `f64` sorts.
+fn depth_order<T: Real>(proj: &[Projected<T>]) -> Vec<u32> {
+    let visible = proj.par_iter().enumerate().filter(|(_, p)| p.visible());
+    if std::mem::size_of::<T>() == 4 {
+        let mut keys: Vec<u64> = visible
+            .map(|(i, p)| (u64::from((p.depth.f64() as f32).to_bits()) << 32) | i as u64)
+            .collect();
+        keys.par_sort_unstable();
+        keys.par_iter().map(|&k| k as u32).collect()
+    } else {
+        let mut keys: Vec<(u64, u32)> = visible
+            .map(|(i, p)| (p.depth.f64().to_bits(), i as u32))
+            .collect();
+        keys.par_sort_unstable();
+        keys.par_iter().map(|&(_, i)| i).collect()
+    }
+}
+
 /// Packs the visible Gaussians and bins them into tiles.
 pub(crate) fn bin_tiles<T: Real>(
     proj: &[Projected<T>],
@@ -225,15 +246,7 @@ pub(crate) fn bin_tiles<T: Real>(
     // One global sort of the visible Gaussians by (depth, index): z >= near > 0, so the f64 bit
     // pattern orders like the value, and the index breaks exact ties as CUB's stable radix sort
     // does. Everything below visits splats in this order, so every tile list comes out sorted.
-    let mut order: Vec<(u64, u32)> = proj
-        .iter()
-        .enumerate()
-        .filter(|(_, p)| p.visible())
-        .map(|(i, p)| (p.depth.f64().to_bits(), i as u32))
-        .collect();
-    order.par_sort_unstable();
-    let gauss_of: Vec<u32> = order.iter().map(|&(_, gi)| gi).collect();
-    drop(order);
+    let gauss_of = depth_order(proj);
     let thr = T::c(ALPHA_THRESHOLD);
     // Packed splats and their tile rectangles [tx0, tx1) x [ty0, ty1), front to back: the row
     // lists below and the row workers' per-tile lists then read them in order instead of
