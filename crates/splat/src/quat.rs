@@ -7,6 +7,7 @@
 //! `[[r00, r01, r02], ...]` acting on column vectors.
 
 use crate::scalar::{Mat3, Real};
+use std::ops::{Add, Mul, Sub};
 
 /// Rotation matrix of a unit quaternion `(w, x, y, z)`: gsplat's `_quat_to_rotmat`, the
 /// formula the rasterizer's gradients are written for.
@@ -37,8 +38,17 @@ pub fn rotmat_from_xyzw_unnormalised(q: [f64; 4]) -> Mat3<f64> {
 /// reference's guard against zero: VGGT's above, AnySplat's `2 / (|q|^2 + 1e-8)` in f32).
 #[inline(always)]
 pub fn rotmat_from_xyzw_with_s<T: Real>(q: [T; 4], s: T) -> Mat3<T> {
+    rotmat_formula(q, s, T::one())
+}
+
+/// [`rotmat_from_xyzw_with_s`]'s formula for any type with `+`, `-` and `*` (also the projection's
+/// SIMD lanes, which must evaluate it in the same order to give the same bits).
+#[inline(always)]
+pub(crate) fn rotmat_formula<A>(q: [A; 4], s: A, one: A) -> [[A; 3]; 3]
+where
+    A: Copy + Add<Output = A> + Sub<Output = A> + Mul<Output = A>,
+{
     let [x, y, z, w] = q;
-    let one = T::one();
     [
         [
             one - s * (y * y + z * z),

@@ -9,6 +9,7 @@
 
 use super::{CamCtx, CullReason, Projected, RasterizeMode, ALPHA_THRESHOLD};
 use crate::gaussians::Gaussians;
+use crate::quat;
 use crate::scalar::Real;
 use crate::sh::{eval_bases, Arith};
 use std::ops::{Add, Div, Mul, Neg, Sub};
@@ -248,23 +249,7 @@ pub(crate) fn project_group<T: Real>(
     let d = qn_len.max(s(T::c(1e-12)));
     let [w, x, y, zq] = [q[0] / d, q[1] / d, q[2] / d, q[3] / d];
     let (one, two) = (s(T::one()), s(T::c(2.0)));
-    let rot = [
-        [
-            one - two * (y * y + zq * zq),
-            two * (x * y - zq * w),
-            two * (x * zq + y * w),
-        ],
-        [
-            two * (x * y + zq * w),
-            one - two * (x * x + zq * zq),
-            two * (y * zq - x * w),
-        ],
-        [
-            two * (x * zq - y * w),
-            two * (y * zq + x * w),
-            one - two * (x * x + y * y),
-        ],
-    ];
+    let rot = quat::rotmat_formula([x, y, zq, w], two, one);
     let log_scale: [V<T>; 3] = fields(&g.log_scales, idx);
     let scale = [
         log_scale[0].kexp(),
