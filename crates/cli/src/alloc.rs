@@ -79,8 +79,11 @@ pub fn rss_high_water() -> Option<usize> {
 /// mimalloc's `mi_option_purge_delay` (see `mimalloc.h`, `mi_option_e`).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
-/// Keeps freed pages for a second before returning them to the kernel (mimalloc's default is
-/// 10 ms): repeated renders then reuse warm memory instead of paying a page fault per 4 KiB.
+/// Keeps freed pages for a second before returning them to the kernel, so that repeated renders
+/// reuse warm memory instead of paying a page fault per 4 KiB. (mimalloc v2's default was
+/// 10 ms; v3, which the crate now builds, already defaults to 1 s, so this pins that value.
+/// Never purging, measured, cut page zeroing but raised `reconstruct`'s peak RSS by 0.8 GB:
+/// docs/BENCHMARKS.md.)
 pub fn keep_freed_pages() {
     // SAFETY: sets a process-wide allocator option; valid at any time.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };

@@ -254,6 +254,7 @@ fn forward_one<T: Real>(g: &Gaussians<T>, i: usize, cc: &CamCtx<T>, with_color: 
         cov2: [zero; 3],
         det: zero,
         det_orig: zero,
+        // gaussians::sigmoid with kexp.
         opacity: T::one() / (T::one() + (-g.opacity_logits[i]).kexp()),
         proj: Projected::default(),
         dir: [zero; 3],

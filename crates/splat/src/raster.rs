@@ -213,10 +213,11 @@ pub(crate) fn meeting_tiles<T: Real>(
         .collect()
 }
 
-/// The visible Gaussians' indices sorted by (depth, index), built and sorted on every core. For
-/// `f32` the key is one `u64` (the depth's bits over the index: z >= near > 0, so the bits
-/// order like the value, and an `f32` widens to `f64` exactly, so the order is the `f64` one):
-/// half the bytes of the `(u64, u32)` pairs that `f64` sorts.
+/// The visible Gaussians' indices sorted by (depth, index), built and sorted on every core:
+/// z >= near > 0, so a depth's bit pattern orders like its value, and the index breaks exact
+/// ties as CUB's stable radix sort does. For `f32` the key is one `u64` (the depth's `f32` bits
+/// over the index; an `f32` widens to `f64` exactly, so the order is the `f64` one): half the
+/// bytes of the `(u64, u32)` pairs that `f64` sorts.
 fn depth_order<T: Real>(proj: &[Projected<T>]) -> Vec<u32> {
     let visible = proj.par_iter().enumerate().filter(|(_, p)| p.visible());
     if std::mem::size_of::<T>() == 4 {
@@ -243,9 +244,8 @@ pub(crate) fn bin_tiles<T: Real>(
 ) -> TileBins<T> {
     let tiles_x = width.div_ceil(tile_size);
     let tiles_y = height.div_ceil(tile_size);
-    // One global sort of the visible Gaussians by (depth, index): z >= near > 0, so the f64 bit
-    // pattern orders like the value, and the index breaks exact ties as CUB's stable radix sort
-    // does. Everything below visits splats in this order, so every tile list comes out sorted.
+    // One global sort of the visible Gaussians by (depth, index); everything below visits
+    // splats in this order, so every tile list comes out sorted.
     let gauss_of = depth_order(proj);
     let thr = T::c(ALPHA_THRESHOLD);
     // Packed splats and their tile rectangles [tx0, tx1) x [ty0, ty1), front to back: the row

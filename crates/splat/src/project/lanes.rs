@@ -2,7 +2,7 @@
 //! Gaussians (structure of arrays) that the SIMD copies of [`crate::simd::multiversion`]
 //! vectorise. `forward_one` stays the reference: every step here is its IEEE operation in its
 //! order (the same zero products of the Jacobian, the same left-to-right sums, `max` / `min` with
-//! its NaN rule, libm's `exp` and `ln` lane by lane), so the two give the same bits at every SIMD
+//! its NaN rule, the same inlined `kexp` / `kln`), so the two give the same bits at every SIMD
 //! level (`project_lanes_give_the_bits_of_forward_one` checks every field of every cull reason).
 //! The culling tests become lane masks: all eight lanes run every step, and a lane takes the
 //! fields its scalar twin would have set before its early return.
@@ -263,7 +263,7 @@ pub(crate) fn project_group<T: Real>(
         }
     }
     let cov3 = mat_mul(&m, &transpose(&m));
-    // gaussians::sigmoid.
+    // forward_one's sigmoid (with kexp).
     let logit: [V<T>; 1] = fields(&g.opacity_logits, idx);
     let opacity = one / (one + (-logit[0]).kexp());
     let mut r_cam = [[zero; 3]; 3];
