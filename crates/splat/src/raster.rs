@@ -5,7 +5,7 @@
 //!
 //! Per tile, Gaussians are visited in ascending depth (ties by index, as CUB's stable radix sort
 //! gives) and each one only touches the pixel blocks of its opacity-aware box (the bounding box
-//! of its alpha >= 1/255 ellipse, widened by a pixel for rounding): outside the ellipse alpha <
+//! of its alpha >= 1/255 ellipse with a margin, [`pixel_box_half`]): outside the ellipse alpha <
 //! 1/255 by construction and the lane is skipped, so a pixel sees exactly the sequence that a
 //! per-pixel loop over all visible Gaussians would see, and the tile size cannot change a pixel's
 //! value. Pixels are processed in blocks of `LANES`
@@ -94,43 +94,44 @@ fn prefetch<V>(v: &[V], i: usize) {
     }
 }
 
-/// Per-thread scratch: the lists of one tile row, one list per tile.
-struct RowLists<T> {
-    splats: Vec<Vec<Splat2d<T>>>,
+/// Per-thread scratch: the ids of the splats of one tile row, one list per tile. The kernels read
+/// the packed splats in place through them ([`Seg`]): copying each 60-byte splat into every
+/// tile's list was a tenth of a 1M-Gaussian forward and a third of its rasterize phase.
+struct RowLists {
     ids: Vec<Vec<u32>>,
 }
 
-impl<T: Copy> RowLists<T> {
+impl RowLists {
     fn new() -> Self {
-        RowLists {
-            splats: Vec::new(),
-            ids: Vec::new(),
-        }
+        RowLists { ids: Vec::new() }
     }
 
     /// Fills the lists of tile row `ty` (depth order preserved).
-    fn build(&mut self, bins: &TileBins<T>, ty: usize) {
+    fn build<T>(&mut self, bins: &TileBins<T>, ty: usize) {
         let nx = bins.tiles_x;
-        self.splats.resize_with(nx, Vec::new);
         self.ids.resize_with(nx, Vec::new);
-        for tx in 0..nx {
-            self.splats[tx].clear();
-            self.ids[tx].clear();
+        for list in &mut self.ids {
+            list.clear();
         }
         let row = &bins.by_row[ty];
         for (i, &vi) in row.iter().enumerate() {
             if let Some(&ahead) = row.get(i + PREFETCH_AHEAD) {
-                prefetch(&bins.splats, ahead as usize);
                 prefetch(&bins.rects, ahead as usize);
             }
             let r = bins.rects[vi as usize];
-            let sp = bins.splats[vi as usize];
             for tx in r[0] as usize..r[1] as usize {
-                self.splats[tx].push(sp);
                 self.ids[tx].push(vi);
             }
         }
     }
+}
+
+/// One tile's list for the kernels: the packed splats `splats[ids[0]], splats[ids[1]],
+/// ...`, front to back.
+#[derive(Clone, Copy)]
+pub(crate) struct Seg<'a, T> {
+    pub splats: &'a [Splat2d<T>],
+    pub ids: &'a [u32],
 }
 
 /// gsplat's tile range of a projected splat, `[tx0, tx1, ty0, ty1)`: `[floor((m - r) / ts),
@@ -143,19 +144,44 @@ fn tile_range<T: Real>(
     tiles_y: usize,
 ) -> [u32; 4] {
     let ts = T::c(tile_size as f64);
-    let tile = |v: T, n: usize| -> u32 {
-        let v = v.max(T::zero()).min(T::c(n as f64));
-        v.to_u32().unwrap_or(0)
-    };
     let rx = T::c(p.radii[0] as f64);
     let ry = T::c(p.radii[1] as f64);
     let [mx, my] = p.mean2d;
+    let (nx, ny) = (tiles_x as i32, tiles_y as i32);
     [
-        tile(((mx - rx) / ts).floor(), tiles_x),
-        tile(((mx + rx) / ts).ceil(), tiles_x),
-        tile(((my - ry) / ts).floor(), tiles_y),
-        tile(((my + ry) / ts).ceil(), tiles_y),
+        floor_clamped((mx - rx) / ts, 0, nx) as u32,
+        ceil_clamped((mx + rx) / ts, 0, nx) as u32,
+        floor_clamped((my - ry) / ts, 0, ny) as u32,
+        ceil_clamped((my + ry) / ts, 0, ny) as u32,
     ]
+}
+
+/// `floor(v)` clamped to `[lo, hi]`, without libm's `floorf` call (baseline x86-64 has no
+/// rounding instruction; the calls were a twentieth of binning a 1M-Gaussian scene): clamping
+/// to integers first changes no result (`floor` is monotone and fixes integers), and then the
+/// truncation `as i32` is exact and one compare corrects it for negative fractions. A NaN
+/// clamps to `lo`, as `v.floor().max(lo)` does.
+#[inline(always)]
+pub(crate) fn floor_clamped<T: Real>(v: T, lo: i32, hi: i32) -> i32 {
+    let v = v.max(T::c(lo as f64)).min(T::c(hi as f64));
+    let t = v.to_i32_sat();
+    if T::c(t as f64) > v {
+        t - 1
+    } else {
+        t
+    }
+}
+
+/// `ceil(v)` clamped to `[lo, hi]`, as [`floor_clamped`].
+#[inline(always)]
+pub(crate) fn ceil_clamped<T: Real>(v: T, lo: i32, hi: i32) -> i32 {
+    let v = v.max(T::c(lo as f64)).min(T::c(hi as f64));
+    let t = v.to_i32_sat();
+    if T::c(t as f64) < v {
+        t + 1
+    } else {
+        t
+    }
 }
 
 /// The tiles (`[tiles_y * tiles_x]`, row-major) that the visible splats of `proj` touch.
@@ -246,7 +272,9 @@ pub(crate) fn bin_tiles<T: Real>(
     let tiles_y = height.div_ceil(tile_size);
     // One global sort of the visible Gaussians by (depth, index); everything below visits
     // splats in this order, so every tile list comes out sorted.
+    let tq0 = std::time::Instant::now();
     let gauss_of = depth_order(proj);
+    let tq1 = std::time::Instant::now();
     let thr = T::c(ALPHA_THRESHOLD);
     // Packed splats and their tile rectangles [tx0, tx1) x [ty0, ty1), front to back: the row
     // lists below and the row workers' per-tile lists then read them in order instead of
@@ -260,18 +288,16 @@ pub(crate) fn bin_tiles<T: Real>(
                 prefetch(proj, ahead as usize);
             }
             let p = &proj[gauss_of[i] as usize];
-            let rx = T::c(p.radii[0] as f64);
-            let ry = T::c(p.radii[1] as f64);
+            let sigma_cut = (p.opacity_eff / thr).kln() + T::c(1e-2);
+            let [hx, hy] = pixel_box_half(p, sigma_cut);
             let [mx, my] = p.mean2d;
-            let clampi = |v: T, lo: i32, hi: i32| -> i32 {
-                let v = v.max(T::c(lo as f64)).min(T::c(hi as f64));
-                v.to_i32().unwrap_or(lo)
-            };
-            // Pixel centres j + 0.5 within [mx - rx - 1, mx + rx + 1].
-            let x0 = clampi((mx - rx - T::c(1.5)).ceil(), 0, width as i32 - 1);
-            let x1 = clampi((mx + rx + T::c(0.5)).floor(), -1, width as i32 - 1);
-            let y0 = clampi((my - ry - T::c(1.5)).ceil(), 0, height as i32 - 1);
-            let y1 = clampi((my + ry + T::c(0.5)).floor(), -1, height as i32 - 1);
+            // Pixel centres j + 0.5 within [mx - hx, mx + hx] x [my - hy, my + hy].
+            let (wl, hl) = (width as i32 - 1, height as i32 - 1);
+            let half = T::c(0.5);
+            let x0 = ceil_clamped(mx - hx - half, 0, wl);
+            let x1 = floor_clamped(mx + hx - half, -1, wl);
+            let y0 = ceil_clamped(my - hy - half, 0, hl);
+            let y1 = floor_clamped(my + hy - half, -1, hl);
             let rect = tile_range(p, tile_size, tiles_x, tiles_y);
             let s = Splat2d {
                 mx,
@@ -282,7 +308,7 @@ pub(crate) fn bin_tiles<T: Real>(
                 opac: p.opacity_eff,
                 col: p.color,
                 z: p.depth,
-                sigma_cut: (p.opacity_eff / thr).ln() + T::c(1e-2),
+                sigma_cut,
                 x0,
                 x1,
                 y0,
@@ -291,16 +317,10 @@ pub(crate) fn bin_tiles<T: Real>(
             (s, rect)
         })
         .unzip();
+    let tq2 = std::time::Instant::now();
     // Bucket by tile row (tiles of one row are contiguous in the lists), then bin rows in
     // parallel, each writing only its own slice.
-    let mut by_row: Vec<Vec<u32>> = vec![Vec::new(); tiles_y];
-    for (vi, r) in rects.iter().enumerate() {
-        if r[0] < r[1] {
-            for ty in r[2]..r[3] {
-                by_row[ty as usize].push(vi as u32);
-            }
-        }
-    }
+    let by_row = bucket_rows(&rects, tiles_y);
     let n_isect = by_row
         .par_iter()
         .map(|list| {
@@ -309,6 +329,14 @@ pub(crate) fn bin_tiles<T: Real>(
                 .sum::<usize>()
         })
         .sum();
+    if std::env::var("TQ").is_ok() {
+        eprintln!(
+            "bin: order {:.1} pack {:.1} rows {:.1}",
+            (tq1 - tq0).as_secs_f64() * 1e3,
+            (tq2 - tq1).as_secs_f64() * 1e3,
+            tq2.elapsed().as_secs_f64() * 1e3
+        );
+    }
     TileBins {
         tile_size,
         tiles_x,
@@ -319,6 +347,70 @@ pub(crate) fn bin_tiles<T: Real>(
         by_row,
         n_isect,
     }
+}
+
+/// Half-widths `[hx, hy]` of the pixel box of a visible splat: every pixel centre outside
+/// `mean2d +- [hx, hy]` has sigma above `sigma_cut`, so the kernels' lane test fails there and
+/// skipping it changes no pixel.
+///
+/// At horizontal offset dx, sigma is at least `dx^2 / (2 Sxx)` (its minimum over dy; S = the
+/// inverse of the conic), so the box of the ellipse sigma <= cut is `sqrt(2 cut Sxx)` wide each
+/// side. It is widened by 1 % and 0.01 px, which puts sigma at its edge more than 2 % above the
+/// cut, far beyond the rounding of the kernels' sigma for a conic of condition number up to 100;
+/// a conic worse conditioned than that (its determinant loses digits) keeps the old box, the
+/// integer radius plus a pixel, as does any box the formula would make wider. For the
+/// feed-forward scenes' sub-pixel Gaussians (radius 1-2) that box spans 5-7 pixel rows where
+/// the ellipse meets 2-3, and every row is a block evaluation per splat.
+#[inline(always)]
+fn pixel_box_half<T: Real>(p: &Projected<T>, sigma_cut: T) -> [T; 2] {
+    let one = T::one();
+    let old = [T::c(p.radii[0] as f64) + one, T::c(p.radii[1] as f64) + one];
+    let [a, b, c] = p.conic;
+    let ac = a * c;
+    let det = ac - b * b;
+    // Also false for NaN.
+    let usable = det > T::c(1e-2) * ac && sigma_cut > T::zero();
+    if !usable {
+        return old;
+    }
+    let widen = |s: T| (T::c(2.0) * sigma_cut * s).sqrt() * T::c(1.01) + T::c(1e-2);
+    let (sxx, syy) = (c / det, a / det);
+    [widen(sxx).min(old[0]), widen(syy).min(old[1])]
+}
+
+/// For each tile row, the indices of the `rects` (`[tx0, tx1, ty0, ty1)`) that cover it, in
+/// increasing order: chunks of the splats bucketed on every core, then each row's pieces joined
+/// in chunk order.
+fn bucket_rows(rects: &[[u32; 4]], tiles_y: usize) -> Vec<Vec<u32>> {
+    let chunk = rects
+        .len()
+        .div_ceil(4 * rayon::current_num_threads())
+        .max(16_384);
+    let pieces: Vec<Vec<Vec<u32>>> = rects
+        .par_chunks(chunk)
+        .enumerate()
+        .map(|(c, part)| {
+            let mut rows: Vec<Vec<u32>> = vec![Vec::new(); tiles_y];
+            for (j, r) in part.iter().enumerate() {
+                if r[0] < r[1] {
+                    for ty in r[2]..r[3] {
+                        rows[ty as usize].push((c * chunk + j) as u32);
+                    }
+                }
+            }
+            rows
+        })
+        .collect();
+    (0..tiles_y)
+        .into_par_iter()
+        .map(|ty| {
+            let mut row = Vec::with_capacity(pieces.iter().map(|p| p[ty].len()).sum());
+            for p in &pieces {
+                row.extend_from_slice(&p[ty]);
+            }
+            row
+        })
+        .collect()
 }
 
 /// sigma of a splat at offset (dx, dy) = mean2d - pixel centre; `cdd` = `c * dy * dy`.
@@ -571,7 +663,7 @@ fn composite_block<T: Real>(
 /// `composite` is [`composite_block`] or an instruction-set copy of it with the same bits.
 #[inline(always)]
 fn forward_tile<T: Real>(
-    seg: &[Splat2d<T>],
+    seg: Seg<'_, T>,
     (x0, x1, y0, y1): (usize, usize, usize, usize),
     bpr: usize,
     composite: impl Fn(&Splat2d<T>, &[T; LANES], &[T; LANES], u32, &mut FwdBlock<T>) -> u32,
@@ -595,7 +687,13 @@ fn forward_tile<T: Real>(
     let n_px = tw * th;
     let mut n_done = 0usize;
     let centres = TileCentres::new((x0, x1, y0, y1), bpr);
-    for (li, s) in seg.iter().enumerate() {
+    for (li, &vi) in seg.ids.iter().enumerate() {
+        // The listed splats are scattered over the packed array (a tile's share of a
+        // front-to-back order over the whole image).
+        if let Some(&ahead) = seg.ids.get(li + PREFETCH_AHEAD) {
+            prefetch(seg.splats, ahead as usize);
+        }
+        let s = &seg.splats[vi as usize];
         for_each_block(
             s,
             (x0, x1, y0, y1),
@@ -620,24 +718,30 @@ fn forward_tile<T: Real>(
 crate::simd::multiversion! {
     avx512,
     /// [`forward_tile`] in the best instruction set of the CPU (same operations, same bits).
-    fn forward_tile_best<T: Real>(seg: &[Splat2d<T>], rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
+    fn forward_tile_best<T: Real>(seg: Seg<'_, T>, rect: (usize, usize, usize, usize), bpr: usize) -> Vec<FwdBlock<T>> {
         forward_tile(seg, rect, bpr, composite_block)
     }
 }
 
-/// The forward tile kernel at the CPU's level: for `f32` on AVX2 and above, the hand-written
-/// AVX2 compositing of [`avx2`] (same operations, same bits); otherwise [`forward_tile_best`].
-/// `seg` is a `Vec` because only a sized type can be asked whether it holds `f32`.
+/// The forward tile kernel at the CPU's level over the splats `ids` of `splats`: for `f32` on
+/// AVX2 and above, the hand-written AVX2 compositing of [`avx2`] (same operations, same bits);
+/// otherwise [`forward_tile_best`]. `splats` is a `Vec` because only a sized type can be asked
+/// whether it holds `f32`.
 #[allow(clippy::ptr_arg)]
 fn forward_tile_dispatch<T: Real>(
-    seg: &Vec<Splat2d<T>>,
+    splats: &Vec<Splat2d<T>>,
+    ids: &[u32],
     rect: (usize, usize, usize, usize),
     bpr: usize,
 ) -> Vec<FwdBlock<T>> {
     #[cfg(target_arch = "x86_64")]
     if crate::simd::level() >= crate::simd::Level::Avx2 {
-        let any: &dyn std::any::Any = seg;
-        if let Some(seg32) = any.downcast_ref::<Vec<Splat2d<f32>>>() {
+        let any: &dyn std::any::Any = splats;
+        if let Some(splats32) = any.downcast_ref::<Vec<Splat2d<f32>>>() {
+            let seg32 = Seg {
+                splats: splats32,
+                ids,
+            };
             // SAFETY: `level` detected the features of the copy called on this CPU.
             #[allow(unsafe_code)]
             let out = unsafe {
@@ -653,7 +757,7 @@ fn forward_tile_dispatch<T: Real>(
             }
         }
     }
-    forward_tile_best(seg, rect, bpr)
+    forward_tile_best(Seg { splats, ids }, rect, bpr)
 }
 
 /// The forward tile kernel alone (`nemosplat bench render`'s last table): one 16x16 tile that
@@ -686,10 +790,11 @@ pub(crate) fn time_tile_kernel(n: usize, repeats: usize) -> (usize, f64) {
             }
         })
         .collect();
+    let ids: Vec<u32> = (0..n as u32).collect();
     let mut secs = Vec::with_capacity(repeats);
     for _ in 0..repeats.max(1) {
         let t = std::time::Instant::now();
-        let blocks = forward_tile_dispatch(&seg, (0, ts, 0, ts), bpr);
+        let blocks = forward_tile_dispatch(&seg, &ids, (0, ts, 0, ts), bpr);
         secs.push(t.elapsed().as_secs_f64());
         std::hint::black_box(blocks);
     }
@@ -745,8 +850,7 @@ pub(crate) fn rasterize_tiles<T: Real>(
                 lists.build(bins, ty);
                 for tx in (0..bins.tiles_x).filter(|&tx| wanted(row + tx)) {
                     let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
-                    let seg = &lists.splats[tx];
-                    let blocks = forward_tile_dispatch(seg, rect, bpr);
+                    let blocks = forward_tile_dispatch(&bins.splats, &lists.ids[tx], rect, bpr);
                     let (x0, x1, y0, y1) = rect;
                     for py in y0..y1 {
                         for px in x0..x1 {
@@ -806,7 +910,8 @@ pub(crate) fn composite_weights<T: Real>(
                 let mut t = vec![T::one(); tw * (y1 - y0)];
                 let mut done = vec![false; tw * (y1 - y0)];
                 let mut n_done = 0usize;
-                for (s, &vi) in lists.splats[tx].iter().zip(&lists.ids[tx]) {
+                for &vi in &lists.ids[tx] {
+                    let s = &bins.splats[vi as usize];
                     let gid = bins.gauss_of[vi as usize];
                     let (sx0, sx1) = (
                         (s.x0.max(0) as usize).max(x0),
@@ -1005,7 +1110,7 @@ fn backward_block<T: Real>(
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn backward_tile<T: Real>(
-    seg: &[Splat2d<T>],
+    seg: Seg<'_, T>,
     fwd: &RasterOut<T>,
     background: [T; 3],
     v_color: &[[T; 4]],
@@ -1016,7 +1121,7 @@ fn backward_tile<T: Real>(
 ) -> Vec<SplatGrad<T>> {
     let zero = T::zero();
     let th = y1 - y0;
-    let mut grads = vec![SplatGrad::default(); seg.len()];
+    let mut grads = vec![SplatGrad::default(); seg.ids.len()];
     let mut max_last = 0u32;
     // Lanes outside the image keep last = 0, so no splat ever touches them.
     let mut blocks: Vec<BwdBlock<T>> = vec![
@@ -1053,7 +1158,10 @@ fn backward_tile<T: Real>(
     let mut work: Vec<(usize, T, [T; LANES], [T; LANES], [T; LANES])> =
         Vec::with_capacity(th * bpr);
     for li in (0..max_last as usize).rev() {
-        let s = &seg[li];
+        if let Some(behind) = li.checked_sub(PREFETCH_AHEAD) {
+            prefetch(seg.splats, seg.ids[behind] as usize);
+        }
+        let s = &seg.splats[seg.ids[li] as usize];
         let mut lg = LaneGrad {
             col: [[zero; LANES]; 4],
             opac: [zero; LANES],
@@ -1102,7 +1210,7 @@ crate::simd::multiversion! {
     avx2,
     /// [`backward_tile`] in the best instruction set of the CPU (same operations, same bits).
     fn backward_tile_best<T: Real>(
-        seg: &[Splat2d<T>],
+        seg: Seg<'_, T>,
         fwd: &RasterOut<T>,
         background: [T; 3],
         v_color: &[[T; 4]],
@@ -1136,16 +1244,12 @@ pub(crate) fn rasterize_backward<T: Real>(
             let mut out = Vec::new();
             for tx in 0..bins.tiles_x {
                 let rect = tile_rect(ts, bins.tiles_x, ty * bins.tiles_x + tx, width, height);
-                let grads = backward_tile_best(
-                    &lists.splats[tx],
-                    fwd,
-                    background,
-                    v_color,
-                    v_alpha,
-                    rect,
-                    width,
-                    bpr,
-                );
+                let seg = Seg {
+                    splats: &bins.splats,
+                    ids: &lists.ids[tx],
+                };
+                let grads =
+                    backward_tile_best(seg, fwd, background, v_color, v_alpha, rect, width, bpr);
                 out.extend(
                     lists.ids[tx]
                         .iter()
@@ -1164,4 +1268,64 @@ pub(crate) fn rasterize_backward<T: Real>(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn check<T: Real + std::fmt::Debug>(v: T, lo: i32, hi: i32) {
+        let (l, h) = (T::c(lo as f64), T::c(hi as f64));
+        let want_f = v.floor().max(l).min(h).to_i32();
+        let want_c = v.ceil().max(l).min(h).to_i32();
+        assert_eq!(
+            Some(floor_clamped(v, lo, hi)),
+            want_f,
+            "floor of {v:?} in [{lo}, {hi}]"
+        );
+        assert_eq!(
+            Some(ceil_clamped(v, lo, hi)),
+            want_c,
+            "ceil of {v:?} in [{lo}, {hi}]"
+        );
+    }
+
+    /// The libm-free floor and ceil give libm's results clamped, for fractions of both signs,
+    /// integers, signed zeros, values beyond the clamp and beyond i32, infinities and NaN.
+    #[test]
+    fn clamped_floor_and_ceil_are_libms() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let special = [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            1.0,
+            -1.5,
+            2.999_999,
+            -2.999_999,
+            1e12,
+            -1e12,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        for (lo, hi) in [(0, 40), (-1, 319), (0, 0), (-1, -1), (-5, 5)] {
+            for &v in &special {
+                check(v as f32, lo, hi);
+                check(v, lo, hi);
+            }
+            for _ in 0..20_000 {
+                let v: f64 = rng.gen_range(-400.0..400.0);
+                check(v as f32, lo, hi);
+                check(v, lo, hi);
+                let k = rng.gen_range(-400..400) as f64;
+                check(k as f32, lo, hi);
+                check(k, lo, hi);
+            }
+        }
+    }
 }

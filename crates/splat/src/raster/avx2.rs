@@ -5,7 +5,7 @@
 //! gives the same bits; `tests/invariance.rs` checks that on every build.
 #![allow(unsafe_code)]
 
-use super::{forward_tile, FwdBlock, Splat2d, ALPHA_MAX, LANES, T_STOP};
+use super::{forward_tile, FwdBlock, Seg, Splat2d, ALPHA_MAX, LANES, T_STOP};
 use crate::project::ALPHA_THRESHOLD;
 use std::arch::x86_64::*;
 
@@ -15,7 +15,7 @@ use std::arch::x86_64::*;
 /// The CPU must support AVX2.
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn forward_tile_f32(
-    seg: &[Splat2d<f32>],
+    seg: Seg<'_, f32>,
     rect: (usize, usize, usize, usize),
     bpr: usize,
 ) -> Vec<FwdBlock<f32>> {
@@ -32,7 +32,7 @@ pub(super) unsafe fn forward_tile_f32(
 /// The CPU must support AVX2, AVX-512F, VL, DQ and BW.
 #[target_feature(enable = "avx2,avx512f,avx512vl,avx512dq,avx512bw")]
 pub(super) unsafe fn forward_tile_f32_avx512(
-    seg: &[Splat2d<f32>],
+    seg: Seg<'_, f32>,
     rect: (usize, usize, usize, usize),
     bpr: usize,
 ) -> Vec<FwdBlock<f32>> {
