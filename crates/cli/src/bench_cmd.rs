@@ -212,6 +212,18 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
             r.gaussians, r.width, r.height, p[0], p[1], p[2], p[3]
         );
     }
+    println!();
+    println!("Backward phases (median ms): tile sweeps / per-splat merge / parameters and camera");
+    println!();
+    println!("| Gaussians | image | sweeps | merge | parameters |");
+    println!("|---:|---|---:|---:|---:|");
+    for r in &rows {
+        let p = r.backward_phases_ms;
+        println!(
+            "| {} | {}x{} | {:.1} | {:.1} | {:.1} |",
+            r.gaussians, r.width, r.height, p[0], p[1], p[2]
+        );
+    }
     let kernel_calls = a.repeats.max(5);
     let (ns, blocks) = nemosplat_splat::bench::tile_kernel_ns_per_block(kernel_calls);
     println!();

@@ -93,6 +93,8 @@ pub struct Row {
     pub peak_forward_backward_mib: f64,
     /// Medians of the forward phases: project, bin, rasterize, compose.
     pub phases_ms: [f64; 4],
+    /// Medians of the backward phases: tile sweeps, per-splat merge, parameter chain rule.
+    pub backward_phases_ms: [f64; 3],
 }
 
 /// Times `n` Gaussians at `w x h`: one warm-up, then `repeats` runs of each measurement.
@@ -133,12 +135,20 @@ pub fn measure(n: usize, w: usize, h: usize, repeats: usize, meter: &dyn PeakMet
     let phases = phases.map(median);
     let peak_f = meter.peak();
     let mut fb = Vec::new();
+    let mut bphases: [Vec<f64>; 3] = Default::default();
     meter.reset();
     for _ in 0..repeats {
         let t = Instant::now();
         let r = render(&g, &cam, &s)?;
         let gr = render_backward(&g, &cam, &s, &r, &cot)?;
         fb.push(t.elapsed().as_secs_f64() * 1e3);
+        let tm = gr.timings;
+        for (v, x) in bphases
+            .iter_mut()
+            .zip([tm.raster_ms, tm.merge_ms, tm.params_ms])
+        {
+            v.push(x);
+        }
         drop((r, gr));
     }
     let peak_fb = meter.peak();
@@ -167,6 +177,7 @@ pub fn measure(n: usize, w: usize, h: usize, repeats: usize, meter: &dyn PeakMet
         peak_forward_mib: mib(peak_f),
         peak_forward_backward_mib: mib(peak_fb),
         phases_ms: phases,
+        backward_phases_ms: bphases.map(median),
     })
 }
 

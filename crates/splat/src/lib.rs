@@ -34,7 +34,7 @@ pub use project::{CullReason, Projected, RasterizeMode, ScreenGrad};
 pub use raster::CompositeWeights;
 pub use render::{
     project, render, render_backward, render_layers, render_projected, render_with_overlay,
-    Cotangents, Gradients, Images, Render, RenderSettings,
+    BackwardTimings, Cotangents, Gradients, Images, Render, RenderSettings,
 };
 pub use scalar::{Mat3, Mat4, Real};
 

@@ -12,6 +12,7 @@ use crate::simd::multiversion;
 use serde::{Deserialize, Serialize};
 
 mod lanes;
+pub(crate) use lanes::ChunkOut;
 
 /// How opacity is treated for small footprints (gsplat `rasterize_mode`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -414,6 +415,101 @@ multiversion!(
     }
 );
 
+/// How the parameter gradients are computed from the screen-space ones.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum ParamKernel {
+    /// Eight Gaussians at a time in SIMD lanes ([`lanes::backward_group`]): the same bits.
+    Lanes,
+    /// [`backward_one`] one Gaussian at a time (the reference).
+    Reference,
+}
+
+/// Parameter gradients of Gaussians `i0..i0 + n` (`n`: the rows of `out`, zero on entry) and
+/// their camera gradients, summed in index order, with `kernel`.
+pub(crate) fn params_chunk<T: Real>(
+    g: &Gaussians<T>,
+    cc: &CamCtx<T>,
+    screen: &[ScreenGrad<T>],
+    i0: usize,
+    out: lanes::ChunkOut<'_, T>,
+    kernel: ParamKernel,
+) -> CamGrad<T> {
+    match kernel {
+        ParamKernel::Lanes => params_chunk_lanes(g, cc, screen, i0, out),
+        ParamKernel::Reference => params_chunk_reference(g, cc, screen, i0, out),
+    }
+}
+
+fn params_chunk_reference<T: Real>(
+    g: &Gaussians<T>,
+    cc: &CamCtx<T>,
+    screen: &[ScreenGrad<T>],
+    i0: usize,
+    out: lanes::ChunkOut<'_, T>,
+) -> CamGrad<T> {
+    let k3 = g.num_coeffs() * 3;
+    let mut acc = CamGrad::default();
+    for (j, o) in out.opacity_logits.iter_mut().enumerate() {
+        let i = i0 + j;
+        let param_out = ParamGradOut {
+            means: &mut out.means[3 * j..3 * j + 3],
+            quats: &mut out.quats[4 * j..4 * j + 4],
+            log_scales: &mut out.log_scales[3 * j..3 * j + 3],
+            opacity_logit: o,
+            sh: &mut out.sh[k3 * j..k3 * j + k3],
+        };
+        let cg = backward_one(g, i, cc, &screen[i], param_out);
+        acc.add(&cg);
+    }
+    acc
+}
+
+/// [`params_chunk`] eight Gaussians at a time (the last group's tail lanes repeat its last
+/// Gaussian and are dropped), compiled for AVX2 only: the lane backward is the crate's largest
+/// function, and one copy (not one a level, as `multiversion!` makes) keeps its build time
+/// low. Below AVX2 the reference runs (the same bits).
+fn params_chunk_lanes<T: Real>(
+    g: &Gaussians<T>,
+    cc: &CamCtx<T>,
+    screen: &[ScreenGrad<T>],
+    i0: usize,
+    out: lanes::ChunkOut<'_, T>,
+) -> CamGrad<T> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::level() >= crate::simd::Level::Avx2 {
+        // SAFETY: `level` detected AVX2 on this CPU.
+        #[allow(unsafe_code)]
+        return unsafe { params_chunk_avx2(g, cc, screen, i0, out) };
+    }
+    params_chunk_reference(g, cc, screen, i0, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(unsafe_code)]
+unsafe fn params_chunk_avx2<T: Real>(
+    g: &Gaussians<T>,
+    cc: &CamCtx<T>,
+    screen: &[ScreenGrad<T>],
+    i0: usize,
+    mut out: lanes::ChunkOut<'_, T>,
+) -> CamGrad<T> {
+    let n = out.opacity_logits.len();
+    let mut acc = CamGrad::default();
+    let mut row = 0;
+    while row < n {
+        let m = (n - row).min(lanes::LANES);
+        let mut idx = [0usize; lanes::LANES];
+        for (l, i) in idx.iter_mut().enumerate() {
+            *i = i0 + row + l.min(m - 1);
+        }
+        let sg = &screen[i0 + row..i0 + row + m];
+        lanes::backward_group(g, &idx, m, cc, sg, &mut out, row, &mut acc);
+        row += m;
+    }
+    acc
+}
+
 /// Gradient of the loss with respect to one Gaussian's screen-space quantities.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ScreenGrad<T> {
@@ -637,8 +733,12 @@ pub(crate) fn backward_one<T: Real>(
     cg
 }
 
+/// `a b` for 2x2 matrices of scalars or lanes (`lanes::backward_group` shares it).
 #[inline(always)]
-fn mat22_mul<T: Real>(a: &[[T; 2]; 2], b: &[[T; 2]; 2]) -> [[T; 2]; 2] {
+pub(crate) fn mat22_mul<S: Copy + std::ops::Add<Output = S> + std::ops::Mul<Output = S>>(
+    a: &[[S; 2]; 2],
+    b: &[[S; 2]; 2],
+) -> [[S; 2]; 2] {
     [
         [
             a[0][0] * b[0][0] + a[0][1] * b[1][0],

@@ -1223,10 +1223,10 @@ crate::simd::multiversion! {
     }
 }
 
-/// Reverse sweep over every tile, in parallel over tile rows. `v_color`: `[H*W]` of
-/// (d/d rgb, d/d depth); `v_alpha`: `[H*W]`. Returns per-splat gradients, summed in tile order
-/// (deterministic for any number of threads).
-pub(crate) fn rasterize_backward<T: Real>(
+/// Reverse sweep over every tile, in parallel over tile rows: one list a tile row of (splat,
+/// gradient) in tile order, which [`merge_rows`] sums per splat. `v_color`: `[H*W]` of
+/// (d/d rgb, d/d depth); `v_alpha`: `[H*W]`.
+pub(crate) fn backward_rows<T: Real>(
     bins: &TileBins<T>,
     fwd: &RasterOut<T>,
     background: [T; 3],
@@ -1234,7 +1234,7 @@ pub(crate) fn rasterize_backward<T: Real>(
     v_alpha: &[T],
     width: usize,
     height: usize,
-) -> Vec<SplatGrad<T>> {
+) -> Vec<Vec<(u32, SplatGrad<T>)>> {
     let ts = bins.tile_size;
     let bpr = ts.div_ceil(LANES);
     let per_row: Vec<Vec<(u32, SplatGrad<T>)>> = (0..bins.tiles_y)
@@ -1261,8 +1261,17 @@ pub(crate) fn rasterize_backward<T: Real>(
             out
         })
         .collect();
-    let mut out = vec![SplatGrad::default(); bins.splats.len()];
-    for row in &per_row {
+    per_row
+}
+
+/// Per-splat sums of [`backward_rows`]' lists, added in row order (the same order for any
+/// number of threads). `n`: the number of splats.
+pub(crate) fn merge_rows<T: Real>(
+    per_row: &[Vec<(u32, SplatGrad<T>)>],
+    n: usize,
+) -> Vec<SplatGrad<T>> {
+    let mut out = vec![SplatGrad::default(); n];
+    for row in per_row {
         for (vi, g) in row {
             out[*vi as usize].add(g);
         }

@@ -6,7 +6,7 @@
 use crate::camera::Camera;
 use crate::error::Result;
 use crate::gaussians::Gaussians;
-use crate::project::{project_all_reference, CamCtx, ScreenGrad};
+use crate::project::{project_all_reference, CamCtx, ParamKernel, ScreenGrad};
 use crate::raster::{decide, sigma_of, vis_of, Splat2d, T_STOP};
 use crate::render::{
     fold_cotangents, params_backward, Cotangents, Gradients, Images, Render, RenderSettings,
@@ -192,5 +192,11 @@ pub fn render_reference_backward<T: Real>(
             }
         }
     }
-    Ok(params_backward(gaussians, &cc, screen, bg))
+    Ok(params_backward(
+        gaussians,
+        &cc,
+        screen,
+        bg,
+        ParamKernel::Reference,
+    ))
 }

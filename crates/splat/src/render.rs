@@ -5,15 +5,16 @@ use crate::camera::Camera;
 use crate::error::{Result, SplatError};
 use crate::gaussians::Gaussians;
 use crate::project::{
-    backward_one, project_all, viewmat_grad, xi_left_from_viewmat_grad, CamCtx, CamGrad,
-    ParamGradOut, Projected, RasterizeMode, ScreenGrad,
+    params_chunk, project_all, viewmat_grad, xi_left_from_viewmat_grad, CamCtx, CamGrad, ChunkOut,
+    ParamKernel, Projected, RasterizeMode, ScreenGrad,
 };
 use crate::raster::{
-    bin_tiles, meeting_tiles, rasterize_backward, rasterize_forward, rasterize_tiles,
+    backward_rows, bin_tiles, meeting_tiles, merge_rows, rasterize_forward, rasterize_tiles,
     touched_tiles, RasterOut, TileBins,
 };
 use crate::scalar::{Mat4, Real};
 use rayon::prelude::*;
+use std::time::Instant;
 
 /// gsplat's default tile size.
 pub const DEFAULT_TILE_SIZE: usize = 16;
@@ -312,6 +313,18 @@ pub struct Gradients<T> {
     pub xi_left: [T; 6],
     /// `[N]` per-Gaussian screen-space gradients (zero for culled Gaussians).
     pub screen: Vec<ScreenGrad<T>>,
+    /// Wall time of each phase of [`render_backward`].
+    pub timings: BackwardTimings,
+}
+
+/// Wall-clock milliseconds of the phases of one [`render_backward`] call: the tiles' reverse
+/// sweeps, adding their per-tile gradients up per splat, and the chain rule back to the
+/// Gaussians' parameters and the camera.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BackwardTimings {
+    pub raster_ms: f64,
+    pub merge_ms: f64,
+    pub params_ms: f64,
 }
 
 fn check_len<T>(what: &str, v: Option<&[T]>, n: usize) -> Result<()> {
@@ -366,13 +379,14 @@ pub(crate) fn fold_cotangents<T: Real>(
 /// same order for any number of threads.
 const PARAM_CHUNK: usize = 512;
 
-/// Maps screen-space gradients to parameter and camera gradients (shared by the tile rasterizer and
-/// the reference implementation).
+/// Maps screen-space gradients to parameter and camera gradients with `kernel` (the tile
+/// rasterizer uses the lanes, the reference implementation the scalar reference; same bits).
 pub(crate) fn params_backward<T: Real>(
     gaussians: &Gaussians<T>,
     cc: &CamCtx<T>,
     screen: Vec<ScreenGrad<T>>,
     background: [T; 3],
+    kernel: ParamKernel,
 ) -> Gradients<T> {
     let n = gaussians.len();
     let k3 = gaussians.num_coeffs() * 3;
@@ -386,6 +400,7 @@ pub(crate) fn params_backward<T: Real>(
         cam_from_world: [[T::zero(); 4]; 4],
         xi_left: [T::zero(); 6],
         screen: Vec::new(),
+        timings: BackwardTimings::default(),
     };
     let partials: Vec<CamGrad<T>> = g
         .means
@@ -395,27 +410,18 @@ pub(crate) fn params_backward<T: Real>(
         .zip(g.opacity_logits.par_chunks_mut(PARAM_CHUNK))
         .zip(g.sh.par_chunks_mut(k3.max(1) * PARAM_CHUNK))
         .enumerate()
-        .map(|(ci, ((((gm, gq), gs), go), gsh))| {
-            let mut acc = CamGrad::default();
-            for (j, o) in go.iter_mut().enumerate() {
-                let i = ci * PARAM_CHUNK + j;
-                let sg = &screen[i];
-                let out = ParamGradOut {
-                    means: &mut gm[3 * j..3 * j + 3],
-                    quats: &mut gq[4 * j..4 * j + 4],
-                    log_scales: &mut gs[3 * j..3 * j + 3],
-                    opacity_logit: o,
-                    sh: if k3 == 0 {
-                        &mut []
-                    } else {
-                        &mut gsh[k3 * j..k3 * j + k3]
-                    },
+        .map(
+            |(ci, ((((means, quats), log_scales), opacity_logits), sh))| {
+                let out = ChunkOut {
+                    means,
+                    quats,
+                    log_scales,
+                    opacity_logits,
+                    sh: if k3 == 0 { &mut [] } else { sh },
                 };
-                let cg = backward_one(gaussians, i, cc, sg, out);
-                acc.add(&cg);
-            }
-            acc
-        })
+                params_chunk(gaussians, cc, &screen, ci * PARAM_CHUNK, out, kernel)
+            },
+        )
         .collect();
     let mut cam = CamGrad::default();
     for p in &partials {
@@ -460,8 +466,12 @@ pub fn render_backward<T: Real>(
     let cc = CamCtx::new(camera, settings.eps2d, settings.radius_clip, settings.mode)?;
     let (vc, va) = fold_cotangents(fwd, cot)?;
     let (w, h) = (camera.width, camera.height);
-    let splat_grads =
-        rasterize_backward(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
+    let t0 = Instant::now();
+    let rows = backward_rows(&fwd.bins, &fwd.raster, settings.background, &vc, &va, w, h);
+    let t1 = Instant::now();
+    let splat_grads = merge_rows(&rows, fwd.bins.splats.len());
+    drop(rows);
+    let t2 = Instant::now();
     let mut screen = vec![ScreenGrad::default(); gaussians.len()];
     for (vi, sg) in splat_grads.iter().enumerate() {
         let gi = fwd.bins.gauss_of[vi] as usize;
@@ -480,5 +490,12 @@ pub fn render_backward<T: Real>(
             bg[k] = bg[k] + tf * v[k];
         }
     }
-    Ok(params_backward(gaussians, &cc, screen, bg))
+    let mut g = params_backward(gaussians, &cc, screen, bg, ParamKernel::Lanes);
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    g.timings = BackwardTimings {
+        raster_ms: ms(t0, t1),
+        merge_ms: ms(t1, t2),
+        params_ms: ms(t2, Instant::now()),
+    };
+    Ok(g)
 }

@@ -5,7 +5,9 @@ use num_traits::Float;
 use std::fmt::{Debug, Display};
 
 /// A floating-point scalar usable by every kernel in this crate.
-pub trait Real: Float + Send + Sync + Debug + Display + Default + 'static + std::iter::Sum {
+pub trait Real:
+    Float + Send + Sync + Debug + Display + Default + 'static + std::iter::Sum + crate::sh::Arith
+{
     /// Converts an `f64` constant (rounding to nearest for `f32`).
     fn c(x: f64) -> Self;
     /// Widens to `f64` (exact for both implementors).

@@ -25,7 +25,7 @@ pub struct Dual3<T> {
     pub d: [T; 3],
 }
 
-impl<T: Real> Add for Dual3<T> {
+impl<T: Arith> Add for Dual3<T> {
     type Output = Self;
     #[inline(always)]
     fn add(self, o: Self) -> Self {
@@ -35,7 +35,7 @@ impl<T: Real> Add for Dual3<T> {
         }
     }
 }
-impl<T: Real> Sub for Dual3<T> {
+impl<T: Arith> Sub for Dual3<T> {
     type Output = Self;
     #[inline(always)]
     fn sub(self, o: Self) -> Self {
@@ -45,7 +45,7 @@ impl<T: Real> Sub for Dual3<T> {
         }
     }
 }
-impl<T: Real> Mul for Dual3<T> {
+impl<T: Arith> Mul for Dual3<T> {
     type Output = Self;
     #[inline(always)]
     fn mul(self, o: Self) -> Self {
@@ -59,21 +59,28 @@ impl<T: Real> Mul for Dual3<T> {
         }
     }
 }
-impl<T: Real> Arith for Dual3<T> {
+impl<T: Arith> Arith for Dual3<T> {
     #[inline(always)]
     fn k(c: f64) -> Self {
         Dual3 {
-            v: T::c(c),
-            d: [T::zero(); 3],
+            v: T::k(c),
+            d: [T::k(0.0); 3],
         }
     }
 }
 
-/// Plain values (the bases alone, e.g. for their parity).
+/// Plain values (every [`Real`] is an [`Arith`]; `k` is [`Real::c`]).
 impl Arith for f64 {
     #[inline(always)]
     fn k(c: f64) -> Self {
         c
+    }
+}
+
+impl Arith for f32 {
+    #[inline(always)]
+    fn k(c: f64) -> Self {
+        c as f32
     }
 }
 
