@@ -621,24 +621,7 @@ pub(crate) fn backward_one<T: Real>(
     // cov2d = J Σc Jᵀ.
     let g2 = [[g_a0, half * g_b0], [half * g_b0, g_c0]];
     let js = mat23_mul33(&f.j, &f.cov_c);
-    let mut g_j = [[zero; 3]; 2];
-    for r in 0..2 {
-        for col in 0..3 {
-            g_j[r][col] = two * (g2[r][0] * js[0][col] + g2[r][1] * js[1][col]);
-        }
-    }
-    let mut g_covc = [[zero; 3]; 3];
-    for p in 0..3 {
-        for q in 0..3 {
-            let mut s = zero;
-            for r in 0..2 {
-                for u in 0..2 {
-                    s = s + f.j[r][p] * g2[r][u] * f.j[u][q];
-                }
-            }
-            g_covc[p][q] = s;
-        }
-    }
+    let (g_j, g_covc) = cov2d_backward(&g2, &f.j, &js, two, zero);
 
     // mean2d = ((fx x + cx z)/z, (fy y + cy z)/z).
     let (mut g_x, mut g_y, mut g_z) = (zero, zero, sg.depth);
@@ -689,48 +672,75 @@ pub(crate) fn backward_one<T: Real>(
 
     // Σ = M Mᵀ, M = R diag(s).
     let g_m = matmul3(&g_cov3, &f.m);
-    let mut g_rot = [[zero; 3]; 3];
-    let mut g_s = [zero; 3];
-    for a in 0..3 {
-        for b in 0..3 {
-            let gmab = two * g_m[a][b];
-            g_rot[a][b] = gmab * f.scale[b];
-            g_s[b] = g_s[b] + gmab * f.rot[a][b];
-        }
-    }
+    let (g_rot, g_s) = scaled_rotation_backward(&g_m, &f.rot, &f.scale, two, zero);
     for b in 0..3 {
         out.log_scales[b] = g_s[b] * f.scale[b];
     }
 
     // R(q̂) and the normalisation of q.
-    let [w, qx, qy, qz] = f.qn;
-    let gr = g_rot;
-    let g_w = two
-        * (-qz * gr[0][1] + qy * gr[0][2] + qz * gr[1][0] - qx * gr[1][2] - qy * gr[2][0]
-            + qx * gr[2][1]);
-    let g_qx = two
-        * (qy * gr[0][1] + qz * gr[0][2] + qy * gr[1][0] - two * qx * gr[1][1] - w * gr[1][2]
-            + qz * gr[2][0]
-            + w * gr[2][1]
-            - two * qx * gr[2][2]);
-    let g_qy = two
-        * (-two * qy * gr[0][0] + qx * gr[0][1] + w * gr[0][2] + qx * gr[1][0] + qz * gr[1][2]
-            - w * gr[2][0]
-            + qz * gr[2][1]
-            - two * qy * gr[2][2]);
-    let g_qz = two
-        * (-two * qz * gr[0][0] - w * gr[0][1] + qx * gr[0][2] + w * gr[1][0]
-            - two * qz * gr[1][1]
-            + qy * gr[1][2]
-            + qx * gr[2][0]
-            + qy * gr[2][1]);
-    let gq = [g_w, g_qx, g_qy, g_qz];
+    let gq = quat::rotmat_unit_wxyz_backward(f.qn, &g_rot, two);
     let dotq = gq[0] * f.qn[0] + gq[1] * f.qn[1] + gq[2] * f.qn[2] + gq[3] * f.qn[3];
     for a in 0..4 {
         out.quats[a] = (gq[a] - f.qn[a] * dotq) / f.qnorm;
     }
     out.means.copy_from_slice(&g_mu);
     cg
+}
+
+/// The backward of `cov2d = J Σc Jᵀ`: `(d/dJ, d/dΣc)` from `g2 = d/d cov2d` (symmetric),
+/// `js = J Σc`, for scalars or lanes (`lanes::backward_group` shares it, in the same order).
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+pub(crate) fn cov2d_backward<S: Copy + std::ops::Add<Output = S> + std::ops::Mul<Output = S>>(
+    g2: &[[S; 2]; 2],
+    j: &[[S; 3]; 2],
+    js: &[[S; 3]; 2],
+    two: S,
+    zero: S,
+) -> ([[S; 3]; 2], [[S; 3]; 3]) {
+    let mut g_j = [[zero; 3]; 2];
+    for r in 0..2 {
+        for col in 0..3 {
+            g_j[r][col] = two * (g2[r][0] * js[0][col] + g2[r][1] * js[1][col]);
+        }
+    }
+    let mut g_covc = [[zero; 3]; 3];
+    for p in 0..3 {
+        for q in 0..3 {
+            let mut s = zero;
+            for r in 0..2 {
+                for u in 0..2 {
+                    s = s + j[r][p] * g2[r][u] * j[u][q];
+                }
+            }
+            g_covc[p][q] = s;
+        }
+    }
+    (g_j, g_covc)
+}
+
+/// The backward of `M = R diag(s)` through `Σ = M Mᵀ`: `(d/dR, d/ds)` from `g_m = d/dΣ M`
+/// (`d/dM = 2 g_m`), for scalars or lanes (same order, same bits).
+#[inline(always)]
+pub(crate) fn scaled_rotation_backward<
+    S: Copy + std::ops::Add<Output = S> + std::ops::Mul<Output = S>,
+>(
+    g_m: &[[S; 3]; 3],
+    rot: &[[S; 3]; 3],
+    scale: &[S; 3],
+    two: S,
+    zero: S,
+) -> ([[S; 3]; 3], [S; 3]) {
+    let mut g_rot = [[zero; 3]; 3];
+    let mut g_s = [zero; 3];
+    for a in 0..3 {
+        for b in 0..3 {
+            let gmab = two * g_m[a][b];
+            g_rot[a][b] = gmab * scale[b];
+            g_s[b] = g_s[b] + gmab * rot[a][b];
+        }
+    }
+    (g_rot, g_s)
 }
 
 /// `a b` for 2x2 matrices of scalars or lanes (`lanes::backward_group` shares it).

@@ -7,7 +7,7 @@
 //! `[[r00, r01, r02], ...]` acting on column vectors.
 
 use crate::scalar::{Mat3, Real};
-use std::ops::{Add, Mul, Sub};
+use std::ops::{Add, Mul, Neg, Sub};
 
 /// Rotation matrix of a unit quaternion `(w, x, y, z)`: gsplat's `_quat_to_rotmat`, the
 /// formula the rasterizer's gradients are written for.
@@ -66,6 +66,37 @@ where
             one - s * (x * x + y * y),
         ],
     ]
+}
+
+/// The backward of [`rotmat_formula`] (s = 2) at a unit quaternion `qn = (w, x, y, z)`:
+/// `d loss / d qn` from `gr = d loss / d R`, for scalars and the SIMD lanes of the projection's
+/// backward, which must evaluate it in the same order to give the same bits.
+#[inline(always)]
+pub(crate) fn rotmat_unit_wxyz_backward<A>(qn: [A; 4], gr: &[[A; 3]; 3], two: A) -> [A; 4]
+where
+    A: Copy + Add<Output = A> + Sub<Output = A> + Mul<Output = A> + Neg<Output = A>,
+{
+    let [w, qx, qy, qz] = qn;
+    let g_w = two
+        * (-qz * gr[0][1] + qy * gr[0][2] + qz * gr[1][0] - qx * gr[1][2] - qy * gr[2][0]
+            + qx * gr[2][1]);
+    let g_qx = two
+        * (qy * gr[0][1] + qz * gr[0][2] + qy * gr[1][0] - two * qx * gr[1][1] - w * gr[1][2]
+            + qz * gr[2][0]
+            + w * gr[2][1]
+            - two * qx * gr[2][2]);
+    let g_qy = two
+        * (-two * qy * gr[0][0] + qx * gr[0][1] + w * gr[0][2] + qx * gr[1][0] + qz * gr[1][2]
+            - w * gr[2][0]
+            + qz * gr[2][1]
+            - two * qy * gr[2][2]);
+    let g_qz = two
+        * (-two * qz * gr[0][0] - w * gr[0][1] + qx * gr[0][2] + w * gr[1][0]
+            - two * qz * gr[1][1]
+            + qy * gr[1][2]
+            + qx * gr[2][0]
+            + qy * gr[2][1]);
+    [g_w, g_qx, g_qy, g_qz]
 }
 
 /// Unit quaternion `(w, x, y, z)` with `w >= 0` of a rotation matrix: the trace when it is

@@ -640,25 +640,7 @@ pub(crate) fn backward_group<T: Real>(
 
     // cov2d = J Σc Jᵀ.
     let g2 = [[g_a0, half * g_b0], [half * g_b0, g_c0]];
-    let (j, js) = (&f.j, &f.js);
-    let mut g_j = [[zero; 3]; 2];
-    for r in 0..2 {
-        for col in 0..3 {
-            g_j[r][col] = two * (g2[r][0] * js[0][col] + g2[r][1] * js[1][col]);
-        }
-    }
-    let mut g_covc = [[zero; 3]; 3];
-    for p in 0..3 {
-        for q in 0..3 {
-            let mut sum = zero;
-            for r in 0..2 {
-                for u in 0..2 {
-                    sum = sum + j[r][p] * g2[r][u] * j[u][q];
-                }
-            }
-            g_covc[p][q] = sum;
-        }
-    }
+    let (g_j, g_covc) = super::cov2d_backward(&g2, &f.j, &f.js, two, zero);
 
     // mean2d = ((fx x + cx z)/z, (fy y + cy z)/z).
     let z = f.mean_c[2];
@@ -706,15 +688,7 @@ pub(crate) fn backward_group<T: Real>(
 
     // Σ = M Mᵀ, M = R diag(s).
     let g_m = mat_mul(&g_cov3, &f.m);
-    let mut g_rot = [[zero; 3]; 3];
-    let mut g_s = [zero; 3];
-    for a in 0..3 {
-        for b in 0..3 {
-            let gmab = two * g_m[a][b];
-            g_rot[a][b] = gmab * f.scale[b];
-            g_s[b] = g_s[b] + gmab * f.rot[a][b];
-        }
-    }
+    let (g_rot, g_s) = super::scaled_rotation_backward(&g_m, &f.rot, &f.scale, two, zero);
     let g_log_scale = [
         g_s[0] * f.scale[0],
         g_s[1] * f.scale[1],
@@ -722,28 +696,7 @@ pub(crate) fn backward_group<T: Real>(
     ];
 
     // R(q̂) and the normalisation of q.
-    let [w, qx, qy, qz] = f.qn;
-    let gr = g_rot;
-    let g_w = two
-        * (-qz * gr[0][1] + qy * gr[0][2] + qz * gr[1][0] - qx * gr[1][2] - qy * gr[2][0]
-            + qx * gr[2][1]);
-    let g_qx = two
-        * (qy * gr[0][1] + qz * gr[0][2] + qy * gr[1][0] - two * qx * gr[1][1] - w * gr[1][2]
-            + qz * gr[2][0]
-            + w * gr[2][1]
-            - two * qx * gr[2][2]);
-    let g_qy = two
-        * (-two * qy * gr[0][0] + qx * gr[0][1] + w * gr[0][2] + qx * gr[1][0] + qz * gr[1][2]
-            - w * gr[2][0]
-            + qz * gr[2][1]
-            - two * qy * gr[2][2]);
-    let g_qz = two
-        * (-two * qz * gr[0][0] - w * gr[0][1] + qx * gr[0][2] + w * gr[1][0]
-            - two * qz * gr[1][1]
-            + qy * gr[1][2]
-            + qx * gr[2][0]
-            + qy * gr[2][1]);
-    let gq = [g_w, g_qx, g_qy, g_qz];
+    let gq = quat::rotmat_unit_wxyz_backward(f.qn, &g_rot, two);
     let qn = f.qn;
     let dotq = gq[0] * qn[0] + gq[1] * qn[1] + gq[2] * qn[2] + gq[3] * qn[3];
     let mut g_quat = gq;
