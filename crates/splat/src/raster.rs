@@ -272,9 +272,7 @@ pub(crate) fn bin_tiles<T: Real>(
     let tiles_y = height.div_ceil(tile_size);
     // One global sort of the visible Gaussians by (depth, index); everything below visits
     // splats in this order, so every tile list comes out sorted.
-    let tq0 = std::time::Instant::now();
     let gauss_of = depth_order(proj);
-    let tq1 = std::time::Instant::now();
     let thr = T::c(ALPHA_THRESHOLD);
     // Packed splats and their tile rectangles [tx0, tx1) x [ty0, ty1), front to back: the row
     // lists below and the row workers' per-tile lists then read them in order instead of
@@ -317,7 +315,6 @@ pub(crate) fn bin_tiles<T: Real>(
             (s, rect)
         })
         .unzip();
-    let tq2 = std::time::Instant::now();
     // Bucket by tile row (tiles of one row are contiguous in the lists), then bin rows in
     // parallel, each writing only its own slice.
     let by_row = bucket_rows(&rects, tiles_y);
@@ -329,14 +326,6 @@ pub(crate) fn bin_tiles<T: Real>(
                 .sum::<usize>()
         })
         .sum();
-    if std::env::var("TQ").is_ok() {
-        eprintln!(
-            "bin: order {:.1} pack {:.1} rows {:.1}",
-            (tq1 - tq0).as_secs_f64() * 1e3,
-            (tq2 - tq1).as_secs_f64() * 1e3,
-            tq2.elapsed().as_secs_f64() * 1e3
-        );
-    }
     TileBins {
         tile_size,
         tiles_x,

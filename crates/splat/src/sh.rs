@@ -158,7 +158,7 @@ pub fn sh_to_color<T: Real>(degree: usize, sh: &[T], dir_unnorm: [T; 3]) -> ([T;
     } else {
         let (d, _) = normalize3(dir_unnorm);
         let mut bb = [T::zero(); 25];
-        eval_real(degree, d, &mut bb);
+        eval_bases(degree, d[0], d[1], d[2], &mut bb);
         b = bb;
     }
     let mut raw = [T::zero(); 3];
@@ -173,16 +173,6 @@ pub fn sh_to_color<T: Real>(degree: usize, sh: &[T], dir_unnorm: [T; 3]) -> ([T;
         col[c] = raw[c].max(T::zero());
     }
     (col, raw)
-}
-
-#[inline(always)]
-fn eval_real<T: Real>(degree: usize, d: [T; 3], out: &mut [T; 25]) {
-    // A thin wrapper gives any Real the Arith interface (plain values, no derivatives).
-    let mut tmp = [W(T::zero()); 25];
-    eval_bases(degree, W(d[0]), W(d[1]), W(d[2]), &mut tmp);
-    for i in 0..25 {
-        out[i] = tmp[i].0;
-    }
 }
 
 /// Backward of [`sh_to_color`]: given the colour gradient, accumulates `d loss / d sh` into
@@ -258,35 +248,4 @@ pub fn normalize3_backward<T: Real>(unit: [T; 3], norm: T, g_unit: [T; 3]) -> [T
         (g_unit[1] - unit[1] * dot) / norm,
         (g_unit[2] - unit[2] * dot) / norm,
     ]
-}
-
-/// Newtype giving any [`Real`] the [`Arith`] interface.
-#[derive(Clone, Copy, Debug)]
-struct W<T>(T);
-impl<T: Real> Add for W<T> {
-    type Output = Self;
-    #[inline(always)]
-    fn add(self, o: Self) -> Self {
-        W(self.0 + o.0)
-    }
-}
-impl<T: Real> Sub for W<T> {
-    type Output = Self;
-    #[inline(always)]
-    fn sub(self, o: Self) -> Self {
-        W(self.0 - o.0)
-    }
-}
-impl<T: Real> Mul for W<T> {
-    type Output = Self;
-    #[inline(always)]
-    fn mul(self, o: Self) -> Self {
-        W(self.0 * o.0)
-    }
-}
-impl<T: Real> Arith for W<T> {
-    #[inline(always)]
-    fn k(c: f64) -> Self {
-        W(T::c(c))
-    }
 }
