@@ -12,6 +12,7 @@
 
 use crate::{check_len, Result, SceneError};
 use nemosplat_splat::{quat, Gaussians};
+use rayon::prelude::*;
 
 /// Activated Gaussians, AnySplat layout.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -52,6 +53,14 @@ fn sh_mask(k: usize) -> f32 {
     }
 }
 
+/// `len` zeros, written in parallel: a large buffer's fresh pages are faulted in (and zeroed by
+/// the kernel) on every core instead of one.
+pub fn zeros(len: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    v.par_extend(rayon::iter::repeat_n(0f32, len));
+    v
+}
+
 /// Number of raw channels per Gaussian (without the confidence) for an SH degree.
 pub fn raw_channels(sh_degree: usize) -> usize {
     1 + 7 + 3 * (sh_degree + 1) * (sh_degree + 1)
@@ -78,25 +87,36 @@ impl GaussianSet {
         let e = 2f32.powf(exponent);
         let mut s = GaussianSet {
             means: means.to_vec(),
+            opacities: zeros(n),
+            scales: zeros(3 * n),
+            rotations_xyzw: zeros(4 * n),
+            harmonics: zeros(3 * k * n),
             sh_degree,
-            ..Default::default()
         };
-        for g in raw.chunks_exact(c) {
-            let p = sigmoid(g[0]);
-            s.opacities
-                .push(0.5 * (1.0 - (1.0 - p).powf(e) + p.powf(1.0 / e)));
-            for i in 0..3 {
-                s.scales.push((0.001 * softplus(g[1 + i])).min(0.3));
-            }
-            let q = &g[4..8];
-            let nq = (q.iter().map(|v| v * v).sum::<f32>()).sqrt() + 1e-8;
-            s.rotations_xyzw.extend(q.iter().map(|v| v / nq));
-            for ch in 0..3 {
-                for j in 0..k {
-                    s.harmonics.push(g[8 + ch * k + j] * sh_mask(j));
+        // One Gaussian a row, in parallel (a fused static set is ~1 M rows).
+        raw.par_chunks_exact(c.max(1))
+            .zip(s.opacities.par_iter_mut())
+            .zip(s.scales.par_chunks_exact_mut(3))
+            .zip(s.rotations_xyzw.par_chunks_exact_mut(4))
+            .zip(s.harmonics.par_chunks_exact_mut(3 * k))
+            .with_min_len(1024)
+            .for_each(|((((g, o), sc), rot), h)| {
+                let p = sigmoid(g[0]);
+                *o = 0.5 * (1.0 - (1.0 - p).powf(e) + p.powf(1.0 / e));
+                for i in 0..3 {
+                    sc[i] = (0.001 * softplus(g[1 + i])).min(0.3);
                 }
-            }
-        }
+                let q = &g[4..8];
+                let nq = (q.iter().map(|v| v * v).sum::<f32>()).sqrt() + 1e-8;
+                for (r, v) in rot.iter_mut().zip(q) {
+                    *r = v / nq;
+                }
+                for ch in 0..3 {
+                    for j in 0..k {
+                        h[ch * k + j] = g[8 + ch * k + j] * sh_mask(j);
+                    }
+                }
+            });
         Ok(s)
     }
 
@@ -193,29 +213,38 @@ impl GaussianSet {
     /// finite).
     pub fn to_splat(&self) -> Gaussians<f32> {
         let k = (self.sh_degree + 1) * (self.sh_degree + 1);
+        let n = self.len();
         let mut g = Gaussians::empty(self.sh_degree);
         g.means = self.means.clone();
-        for q in self.rotations_xyzw.chunks_exact(4) {
-            g.quats_wxyz
-                .extend(quat::wxyz_from_xyzw([q[0], q[1], q[2], q[3]]));
-        }
-        g.log_scales = self.scales.iter().map(|s| s.max(1e-12).ln()).collect();
+        g.quats_wxyz = zeros(4 * n);
+        g.quats_wxyz
+            .par_chunks_exact_mut(4)
+            .zip(self.rotations_xyzw.par_chunks_exact(4))
+            .with_min_len(4096)
+            .for_each(|(out, q)| {
+                out.copy_from_slice(&quat::wxyz_from_xyzw([q[0], q[1], q[2], q[3]]))
+            });
+        g.log_scales = self.scales.par_iter().map(|s| s.max(1e-12).ln()).collect();
         g.opacity_logits = self
             .opacities
-            .iter()
+            .par_iter()
             .map(|&o| {
                 let o = o.clamp(1e-6, 1.0 - 1e-6);
                 (o / (1.0 - o)).ln()
             })
             .collect();
-        g.sh = Vec::with_capacity(3 * k * self.len());
-        for h in self.harmonics.chunks_exact(3 * k) {
-            for j in 0..k {
-                for c in 0..3 {
-                    g.sh.push(h[c * k + j]);
+        // Channel-major `[3, K]` rows to the rasterizer's coefficient-major `[K, 3]`.
+        g.sh = zeros(3 * k * n);
+        g.sh.par_chunks_exact_mut(3 * k)
+            .zip(self.harmonics.par_chunks_exact(3 * k))
+            .with_min_len(1024)
+            .for_each(|(out, h)| {
+                for j in 0..k {
+                    for c in 0..3 {
+                        out[3 * j + c] = h[c * k + j];
+                    }
                 }
-            }
-        }
+            });
         g
     }
 }

@@ -172,12 +172,26 @@ impl Scene4D {
         medium: Option<&Medium>,
     ) -> Result<(Rendered, Rendered)> {
         let settings = RenderSettings::default();
+        let t0 = std::time::Instant::now();
         let static_proj = project(&self.static_splat, camera, &settings)?;
+        tracing::debug!(
+            project_ms = t0.elapsed().as_secs_f64() * 1e3,
+            "static projection"
+        );
         let dynamic = match self.dynamic_splat(i)? {
             Some(d) => project(&d, camera, &settings)?,
             None => Vec::new(),
         };
         let (only, full) = render_with_overlay(static_proj, &dynamic, camera, &settings)?;
+        tracing::debug!(
+            frame = i,
+            static_visible = only.num_visible(),
+            static_total = self.static_splat.len(),
+            intersections = only.num_intersections(),
+            bin_ms = only.timings.bin_ms,
+            raster_ms = only.timings.raster_ms,
+            "static render"
+        );
         let full = self.finish(full, water, medium)?;
         let only = self.finish(only.images, Water::Without, None)?;
         Ok((full, only))
