@@ -341,34 +341,23 @@ pub(crate) fn restored_frame(
     Ok(restored)
 }
 
-/// The state of a streaming reconstruction between frames.
-struct Streaming<'a> {
+/// The network's half of a streaming reconstruction: a frame in, its prediction out.
+struct NetworkSide<'a> {
     net: &'a NemoSplatNet,
     text: Option<&'a Tensor>,
-    cfg: &'a NetworkConfig,
     st: GeometryStream,
-    spill: std::sync::Arc<SpillDir>,
-    asm: SceneAssembler,
-    frames: Vec<FramePrediction>,
-    size: (usize, usize),
-    median_depth: f32,
     t_net: f64,
-    t_scene: f64,
 }
 
-impl Streaming<'_> {
-    /// One frame through the network and into the scene.
-    fn push(&mut self, f: &Frame) -> Result<()> {
+impl NetworkSide<'_> {
+    /// One frame through the network.
+    fn step(&mut self, f: &Frame) -> Result<(FrameOutput, Preprocessed)> {
         let gcfg = &self.net.config.geometry;
-        let sh = self.net.config.gaussian_head.sh_degree;
-        let ch = self.net.config.gaussian_head.output_dim();
-        let (hh, ww) = (f.rgb.height, f.rgb.width);
-        self.size = (hh, ww);
         let t0 = Instant::now();
         let (x, info) = preprocess(
             &[&f.rgb.data],
-            hh,
-            ww,
+            f.rgb.height,
+            f.rgb.width,
             gcfg.input_width,
             gcfg.patch_size,
             &Device::Cpu,
@@ -379,9 +368,35 @@ impl Streaming<'_> {
             .step(&x, &mut self.st, self.text)
             .map_err(model_err)?;
         self.t_net += t0.elapsed().as_secs_f64();
+        Ok((out, info))
+    }
+}
+
+/// The scene's half: a frame's prediction into the scene, its maps spilled to disk. It runs on
+/// its own thread a frame behind the network ([`reconstruct`]), in frame order, so its results
+/// are those of running both halves one after the other.
+struct SceneSide<'a> {
+    cfg: &'a NetworkConfig,
+    water_model: WaterModel,
+    sh: usize,
+    ch: usize,
+    spill: std::sync::Arc<SpillDir>,
+    asm: SceneAssembler,
+    frames: Vec<FramePrediction>,
+    size: (usize, usize),
+    median_depth: f32,
+    t_scene: f64,
+}
+
+impl SceneSide<'_> {
+    /// One frame's prediction `out` (input geometry `info`) into the scene.
+    fn push(&mut self, out: &FrameOutput, info: &Preprocessed, f: &Frame) -> Result<()> {
+        let (sh, ch) = (self.sh, self.ch);
+        let (hh, ww) = (f.rgb.height, f.rgb.width);
+        self.size = (hh, ww);
         let t1 = Instant::now();
         let (h, w) = (out.height, out.width);
-        let cam = FrameCamera::decode(&out.pose_enc, w, h, &info, &f.name);
+        let cam = FrameCamera::decode(&out.pose_enc, w, h, info, &f.name);
         let means = unproject(
             &out.depth,
             w,
@@ -393,11 +408,11 @@ impl Streaming<'_> {
         let water: Vec<bool> = out.water_prob.iter().map(|&p| p >= 0.5).collect();
         // Baked water (the "w/o media head" ablation): open water is Gaussians too, since
         // no formation model paints it.
-        let carries = match self.net.config.water {
+        let carries = match self.water_model {
             WaterModel::Physical => water.clone(),
             WaterModel::Baked => vec![false; water.len()],
         };
-        let (dyn_prob, p_partition) = dynamic_probability(&out, &f.rgb.data, (hh, ww), self.cfg)?;
+        let (dyn_prob, p_partition) = dynamic_probability(out, &f.rgb.data, (hh, ww), self.cfg)?;
         let r = match self.cfg.partition {
             Partition::Disentangler => roles(&p_partition, &carries, self.cfg.tau)?,
             Partition::AllStatic => {
@@ -418,7 +433,7 @@ impl Streaming<'_> {
                 ..GaussianSet::default()
             }
         } else {
-            split_gaussians(&out, &means, &r, sh, ch, &mut self.asm)?
+            split_gaussians(out, &means, &r, sh, ch, &mut self.asm)?
         };
         let camera = cam.camera(ww, hh);
         self.asm.push_frame(
@@ -429,7 +444,7 @@ impl Streaming<'_> {
             },
             dynamic,
         )?;
-        let maps = frame_maps(&out, &f.rgb.data, (hh, ww), dyn_prob)?;
+        let maps = frame_maps(out, &f.rgb.data, (hh, ww), dyn_prob)?;
         // The maps wait on disk for the rendering at the end: memory does not grow with
         // the video.
         let b_inf = maps.medium.b_inf;
@@ -451,6 +466,51 @@ impl Streaming<'_> {
     }
 }
 
+/// Frames the network may run ahead of the scene (each holds one prediction, ~8 MB at 518 px).
+const SCENE_QUEUE: usize = 2;
+
+/// Runs the network over the frames of `input` on this thread and `scene` over its
+/// predictions on a second one, in order, a frame apart: the scene's work (unprojection, the
+/// split, the fusion, the maps) fills the cores while the network waits on its own barriers.
+/// Returns the scene half and the seconds the scene was still busy after the network's last
+/// frame.
+fn run_streaming<'s>(
+    input: &Input,
+    select_frames: FrameSelect,
+    network: &mut NetworkSide<'_>,
+    mut scene: SceneSide<'s>,
+    mut progress: impl FnMut(usize),
+) -> Result<(SceneSide<'s>, f64)> {
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(FrameOutput, Preprocessed, Frame)>(SCENE_QUEUE);
+    std::thread::scope(|sc| {
+        let worker = sc.spawn(move || -> Result<SceneSide<'s>> {
+            for (out, info, f) in rx {
+                scene.push(&out, &info, &f)?;
+            }
+            Ok(scene)
+        });
+        let mut sent = 0;
+        let fed = input.for_each_frame(select_frames, |f| -> Result<()> {
+            let (out, info) = network.step(&f)?;
+            // A closed channel means the scene failed: its error is the one to report.
+            tx.send((out, info, f))
+                .map_err(|_| PipelineError::Invalid("the scene stage stopped".into()))?;
+            sent += 1;
+            progress(sent);
+            Ok(())
+        });
+        drop(tx);
+        let t_wait = Instant::now();
+        let scene = worker
+            .join()
+            .map_err(|_| PipelineError::Invalid("the scene stage panicked".into()))?;
+        let waited = t_wait.elapsed().as_secs_f64();
+        let scene = scene?;
+        fed?;
+        Ok((scene, waited))
+    })
+}
+
 /// Runs the network over `input` and builds the reconstruction. `text`: the unit prompt
 /// embedding. `progress(frames_done)`.
 pub fn reconstruct(
@@ -458,45 +518,47 @@ pub fn reconstruct(
     net: &NemoSplatNet,
     text: Option<&Tensor>,
     cfg: &NetworkConfig,
-    mut progress: impl FnMut(usize),
+    progress: impl FnMut(usize),
 ) -> Result<Reconstruction> {
     cfg.check()?;
     let sh = net.config.gaussian_head.sh_degree;
-    let mut s = Streaming {
+    let mut network = NetworkSide {
         net,
         text,
-        cfg,
         st: net.stream(cfg.cache),
+        t_net: 0.0,
+    };
+    let scene = SceneSide {
+        cfg,
+        water_model: net.config.water,
+        sh,
+        ch: net.config.gaussian_head.output_dim(),
         spill: spill_dir()?,
         asm: SceneAssembler::new(sh, FusePolicy::Every(cfg.fuse_every.max(1)), None),
         frames: Vec::new(),
         size: (0, 0),
         median_depth: 1.0,
-        t_net: 0.0,
         t_scene: 0.0,
     };
     let select_frames = FrameSelect {
         stride: cfg.stride,
         max_frames: cfg.max_frames,
     };
-    input.for_each_frame(select_frames, |f| -> Result<()> {
-        s.push(&f)?;
-        progress(s.frames.len());
-        Ok(())
-    })?;
+    let (scene, scene_after) = run_streaming(input, select_frames, &mut network, scene, progress)?;
     let t2 = Instant::now();
-    let Streaming {
+    let SceneSide {
         asm,
         frames,
         size,
         median_depth,
         spill,
-        t_net,
         mut t_scene,
         ..
-    } = s;
+    } = scene;
+    let t_net = network.t_net;
     let scene = asm.finish(cfg.water_depth_rel * median_depth)?;
-    t_scene += t2.elapsed().as_secs_f64();
+    let t_finish = t2.elapsed().as_secs_f64();
+    t_scene += t_finish;
     let name = input
         .path()
         .file_name()
@@ -530,6 +592,7 @@ pub fn reconstruct(
         timings: vec![
             ("network".into(), t_net),
             ("scene (unproject, partition, fusion)".into(), t_scene),
+            ("scene after the network".into(), scene_after + t_finish),
         ],
         spill: Some(spill),
         refinement: None,
