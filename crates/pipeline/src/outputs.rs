@@ -13,7 +13,7 @@ use nemosplat_data::poses::Mat4;
 use nemosplat_data::{Layer, MaskKind, Overwrite, SequenceMeta, SequenceWriter};
 use nemosplat_medium::Medium;
 use nemosplat_scene::scene4d::{Scene4D, Water};
-use nemosplat_splat::ply::{encode_ply_with, PlyFormat};
+use nemosplat_splat::ply::{write_ply_with, PlyFormat};
 use nemosplat_splat::Camera;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -478,11 +478,7 @@ fn write_scene_plys(
     spz: SpzOutput,
     scene4d: Scene4dOutput,
 ) -> Result<()> {
-    let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| -> Result<()> {
-        let bytes = encode_ply_with(g, PlyFormat::BinaryLittleEndian, &[])
-            .map_err(nemosplat_scene::SceneError::from)?;
-        Ok(nemosplat_data::io::write_atomic(path, &bytes)?)
-    };
+    let ply = |path: &Path, g: &nemosplat_splat::Gaussians<f32>| ply_file(path, g, &[]);
     ply(&sd.join("static.ply"), scene.static_splat())?;
     if spz == SpzOutput::On {
         nemosplat_splat::spz::write_spz(&sd.join("static.spz"), scene.static_splat())
@@ -512,13 +508,28 @@ fn write_scene4d_ply(path: &Path, scene: &Scene4D) -> Result<()> {
         t_center.extend(std::iter::repeat_n((i as f32 + 0.5) / n_frames, d.len()));
         t_scale.extend(std::iter::repeat_n(0.5 / n_frames, d.len()));
     }
-    let ply4 = encode_ply_with(
+    ply_file(
+        path,
         &all.to_splat(),
-        PlyFormat::BinaryLittleEndian,
         &[("trbf_center", &t_center), ("trbf_scale", &t_scale)],
     )
-    .map_err(nemosplat_scene::SceneError::from)?;
-    nemosplat_data::io::write_atomic(path, &ply4)?;
+}
+
+/// A binary little-endian PLY of `g` (and `extra` properties) at `path`, its folder created,
+/// written atomically a chunk of rows at a time.
+fn ply_file(
+    path: &Path,
+    g: &nemosplat_splat::Gaussians<f32>,
+    extra: &[(&str, &[f32])],
+) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|source| nemosplat_data::DataError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    }
+    write_ply_with(path, g, PlyFormat::BinaryLittleEndian, extra)
+        .map_err(nemosplat_scene::SceneError::from)?;
     Ok(())
 }
 
@@ -709,27 +720,40 @@ pub fn write(
     let mut thumbs = Vec::new();
     let mut media = Vec::new();
     let mut metas = Vec::with_capacity(rec.frames.len());
-    in_parallel_chunks(
-        rec.frames.len(),
-        |i| write_frame(&writer, rec, i, k0),
-        |i, fw| {
-            metas.push((fw.meta, fw.cam_from_world));
-            media.push(fw.media);
-            thumbs.extend(fw.thumbs);
-            progress(i + 1, total);
+    // The scene's PLYs (~400 MB for a 1.1 M-Gaussian static set; the disk writes are serial)
+    // are written on a thread of their own while the frames render.
+    let scene_dir = dir.join("scene");
+    std::thread::scope(|sc| -> Result<()> {
+        let plys = sc.spawn(|| write_scene_plys(&scene_dir, &rec.scene, rec.spz, rec.scene4d));
+        let frames = (|| -> Result<()> {
+            in_parallel_chunks(
+                rec.frames.len(),
+                |i| write_frame(&writer, rec, i, k0),
+                |i, fw| {
+                    metas.push((fw.meta, fw.cam_from_world));
+                    media.push(fw.media);
+                    thumbs.extend(fw.thumbs);
+                    progress(i + 1, total);
+                    Ok(())
+                },
+            )?;
+            for (meta, pose) in metas.drain(..) {
+                writer.push_frame(meta, pose);
+            }
+            if !rec.novel_views.is_empty() {
+                let done = rec.frames.len();
+                write_novel_views(&mut writer, rec, held_meta, k0, |i| {
+                    progress(done + i, total)
+                })?;
+            }
             Ok(())
-        },
-    )?;
-    for (meta, pose) in metas {
-        writer.push_frame(meta, pose);
-    }
-    if !rec.novel_views.is_empty() {
-        let done = rec.frames.len();
-        write_novel_views(&mut writer, rec, held_meta, k0, |i| {
-            progress(done + i, total)
-        })?;
-    }
-    write_scene_plys(&dir.join("scene"), &rec.scene, rec.spz, rec.scene4d)?;
+        })();
+        let plys = plys
+            .join()
+            .map_err(|_| crate::PipelineError::Invalid("the PLY writer panicked".into()))?;
+        frames?;
+        plys
+    })?;
     write_holdout(&dir, rec)?;
     write_refinement_curve(&dir, rec)?;
     write_json(

@@ -485,6 +485,32 @@ pub fn encode_ply_with(
     format: PlyFormat,
     extra: &[(&str, &[f32])],
 ) -> Result<Vec<u8>> {
+    let (header, props) = ply_header(g, format, extra)?;
+    let mut bytes = header.into_bytes();
+    match format {
+        PlyFormat::Ascii => {
+            for i in 0..g.len() {
+                let mut r = row(g, i);
+                r.extend(extra.iter().map(|(_, v)| v[i]));
+                // `{}` prints the shortest decimal that parses back to the same f32: lossless.
+                let line: Vec<String> = r.iter().map(|v| format!("{v}")).collect();
+                bytes.extend_from_slice(line.join(" ").as_bytes());
+                bytes.push(b'\n');
+            }
+        }
+        PlyFormat::BinaryLittleEndian | PlyFormat::BinaryBigEndian => {
+            encode_binary_rows(g, extra, props, 0..g.len(), &mut bytes, binary_of(format));
+        }
+    }
+    Ok(bytes)
+}
+
+/// The header of [`encode_ply_with`] and the number of properties a row; checks `g` and `extra`.
+fn ply_header(
+    g: &Gaussians<f32>,
+    format: PlyFormat,
+    extra: &[(&str, &[f32])],
+) -> Result<(String, usize)> {
     g.validate()?;
     if let Some((name, v)) = extra.iter().find(|(_, v)| v.len() != g.len()) {
         return Err(SplatError::shape(
@@ -505,30 +531,165 @@ pub fn encode_ply_with(
         out.push_str(&format!("property float {n}\n"));
     }
     out.push_str("end_header\n");
-    let mut bytes = out.into_bytes();
-    for i in 0..g.len() {
-        let mut r = row(g, i);
-        r.extend(extra.iter().map(|(_, v)| v[i]));
-        match format {
-            PlyFormat::Ascii => {
-                // `{}` prints the shortest decimal that parses back to the same f32: lossless.
-                let line: Vec<String> = r.iter().map(|v| format!("{v}")).collect();
-                bytes.extend_from_slice(line.join(" ").as_bytes());
-                bytes.push(b'\n');
-            }
-            PlyFormat::BinaryLittleEndian => r
-                .iter()
-                .for_each(|v| bytes.extend_from_slice(&v.to_le_bytes())),
-            PlyFormat::BinaryBigEndian => r
-                .iter()
-                .for_each(|v| bytes.extend_from_slice(&v.to_be_bytes())),
+    Ok((out, names.len()))
+}
+
+/// The byte order of a binary format (little-endian for ASCII, which has none).
+fn binary_of(format: PlyFormat) -> fn(f32) -> [u8; 4] {
+    match format {
+        PlyFormat::BinaryBigEndian => f32::to_be_bytes,
+        _ => f32::to_le_bytes,
+    }
+}
+
+/// Rows a chunk when [`write_ply_with`] streams a binary file (~23 MB at SH degree 4).
+const PLY_CHUNK_ROWS: usize = 1 << 16;
+
+/// Writes [`encode_ply_with`]'s bytes to `path` atomically; binary files are encoded and
+/// written a chunk of rows at a time, so a 1 M-Gaussian file never sits in memory whole.
+pub fn write_ply_with(
+    path: &Path,
+    g: &Gaussians<f32>,
+    format: PlyFormat,
+    extra: &[(&str, &[f32])],
+) -> Result<()> {
+    if format == PlyFormat::Ascii {
+        let bytes =
+            encode_ply_with(g, format, extra).map_err(|e| SplatError::file(path, e.to_string()))?;
+        return write_atomic(path, &bytes);
+    }
+    let (header, props) =
+        ply_header(g, format, extra).map_err(|e| SplatError::file(path, e.to_string()))?;
+    crate::atomic_write::write_atomic_with(path, |f| {
+        f.write_all(header.as_bytes())?;
+        let mut buf = Vec::new();
+        let mut start = 0;
+        while start < g.len() {
+            let end = (start + PLY_CHUNK_ROWS).min(g.len());
+            buf.clear();
+            encode_binary_rows(g, extra, props, start..end, &mut buf, binary_of(format));
+            f.write_all(&buf)?;
+            start = end;
+        }
+        Ok(())
+    })
+}
+
+/// Appends the binary rows `rows` of `g` (and `extra`), `props` floats each, to `bytes`: the
+/// bytes of [`row`] one after the other, written in parallel into a buffer sized up front
+/// (growing it, and a `Vec` a row, cost more than the encoding).
+fn encode_binary_rows(
+    g: &Gaussians<f32>,
+    extra: &[(&str, &[f32])],
+    props: usize,
+    rows: std::ops::Range<usize>,
+    bytes: &mut Vec<u8>,
+    to_bytes: fn(f32) -> [u8; 4],
+) {
+    use rayon::prelude::*;
+    let row_bytes = 4 * props;
+    let start = bytes.len();
+    // Sized by zeros written in parallel, so fresh pages are faulted in on every core.
+    bytes.par_extend(rayon::iter::repeat_n(0u8, row_bytes * rows.len()));
+    bytes[start..]
+        .par_chunks_mut(row_bytes.max(1))
+        .zip(rows)
+        .with_min_len(1024)
+        .for_each(|(out, i)| {
+            let mut at = 0;
+            let mut put = |v: f32| {
+                out[at..at + 4].copy_from_slice(&to_bytes(v));
+                at += 4;
+            };
+            for_each_row_value(g, i, &mut put);
+            extra.iter().for_each(|(_, v)| put(v[i]));
+        });
+}
+
+/// Calls `put` with the values of [`row`] `i`, in its order, without building it.
+fn for_each_row_value(g: &Gaussians<f32>, i: usize, put: &mut impl FnMut(f32)) {
+    let k = g.num_coeffs();
+    g.means[3 * i..3 * i + 3].iter().for_each(|&v| put(v));
+    (0..3).for_each(|_| put(0.0));
+    for ch in 0..3 {
+        put(g.sh[i * k * 3 + ch]);
+    }
+    for ch in 0..3 {
+        for kk in 1..k {
+            put(g.sh[i * k * 3 + kk * 3 + ch]);
         }
     }
-    Ok(bytes)
+    put(g.opacity_logits[i]);
+    g.log_scales[3 * i..3 * i + 3].iter().for_each(|&v| put(v));
+    g.quats_wxyz[4 * i..4 * i + 4].iter().for_each(|&v| put(v));
 }
 
 /// Writes Gaussians as an INRIA PLY file, atomically.
 pub fn write_ply(path: &Path, g: &Gaussians<f32>, format: PlyFormat) -> Result<()> {
-    let bytes = encode_ply(g, format).map_err(|e| SplatError::file(path, e.to_string()))?;
-    write_atomic(path, &bytes)
+    write_ply_with(path, g, format, &[])
+}
+
+#[cfg(test)]
+#[allow(clippy::expect_used)] // tests may panic
+mod tests {
+    use super::*;
+
+    /// The serial encoding the parallel one replaced: [`row`] after row.
+    fn binary_reference(g: &Gaussians<f32>, extra: &[(&str, &[f32])], le: bool) -> Vec<u8> {
+        let mut out = Vec::new();
+        for i in 0..g.len() {
+            let mut r = row(g, i);
+            r.extend(extra.iter().map(|(_, v)| v[i]));
+            for v in r {
+                out.extend_from_slice(&if le { v.to_le_bytes() } else { v.to_be_bytes() });
+            }
+        }
+        out
+    }
+
+    /// The file written a chunk at a time holds the bytes of the whole encoding, across a
+    /// chunk boundary, for both byte orders and ASCII.
+    #[test]
+    fn streamed_ply_file_is_the_encoding() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let g = crate::bench::scene_of_degree(PLY_CHUNK_ROWS + 77, 11, 2);
+        let t: Vec<f32> = (0..g.len()).map(|i| i as f32).collect();
+        let extra = [("t", t.as_slice())];
+        for format in [
+            PlyFormat::BinaryLittleEndian,
+            PlyFormat::BinaryBigEndian,
+            PlyFormat::Ascii,
+        ] {
+            let path = dir.path().join("g.ply");
+            write_ply_with(&path, &g, format, &extra).expect("write");
+            let want = encode_ply_with(&g, format, &extra).expect("encode");
+            let got = std::fs::read(&path).expect("read");
+            assert!(got == want, "{format:?}: file differs from the encoding");
+        }
+    }
+
+    #[test]
+    fn parallel_binary_rows_are_the_serial_rows() {
+        for degree in 0..=4 {
+            let g = crate::bench::scene_of_degree(3001, 7 + degree as u64, degree);
+            let t: Vec<f32> = (0..g.len()).map(|i| i as f32 * 0.5).collect();
+            let extra = [("trbf_center", t.as_slice())];
+            for (format, le) in [
+                (PlyFormat::BinaryLittleEndian, true),
+                (PlyFormat::BinaryBigEndian, false),
+            ] {
+                let bytes = encode_ply_with(&g, format, &extra).expect("encode");
+                let body = binary_reference(&g, &extra, le);
+                assert!(
+                    bytes.ends_with(&body),
+                    "degree {degree} {format:?}: rows differ from the serial encoding"
+                );
+                let header = bytes.len() - body.len();
+                assert!(
+                    bytes[..header].ends_with(b"end_header\n"),
+                    "degree {degree}: the rows must follow the header"
+                );
+            }
+        }
+    }
 }
