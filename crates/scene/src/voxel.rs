@@ -28,10 +28,12 @@ pub struct Voxelized {
     pub conf_lse: Vec<f32>,
 }
 
-/// The voxel coordinates of `points: [M, 3]`.
+/// The voxel coordinates of `points: [M, 3]` (in parallel; each is one point's own rounding).
 pub fn voxel_indices(points: &[f32], voxel_size: f32) -> Vec<[i32; 3]> {
+    use rayon::prelude::*;
     points
-        .chunks_exact(3)
+        .par_chunks_exact(3)
+        .with_min_len(4096)
         .map(|p| {
             let q = |x: f32| (x / voxel_size).round_ties_even() as i32;
             [q(p[0]), q(p[1]), q(p[2])]
@@ -75,7 +77,7 @@ pub fn voxelize(points: &[f32], feats: &[f32], conf: &[f32], voxel_size: f32) ->
     use rayon::prelude::*;
     let f = check_inputs(points, feats, conf, voxel_size)?;
     let m = conf.len();
-    let idx = voxel_indices_par(points, voxel_size);
+    let idx = voxel_indices(points, voxel_size);
     let mut order: Vec<u32> = (0..m as u32).collect();
     // Keys are unique (the index breaks ties), so the unstable sort gives the stable order.
     order.par_sort_unstable_by(|&a, &b| idx[a as usize].cmp(&idx[b as usize]).then(a.cmp(&b)));
@@ -139,19 +141,6 @@ pub fn voxelize(points: &[f32], feats: &[f32], conf: &[f32], voxel_size: f32) ->
         feats: fused,
         conf_lse,
     })
-}
-
-/// [`voxel_indices`] in parallel.
-fn voxel_indices_par(points: &[f32], voxel_size: f32) -> Vec<[i32; 3]> {
-    use rayon::prelude::*;
-    points
-        .par_chunks_exact(3)
-        .with_min_len(4096)
-        .map(|p| {
-            let q = |x: f32| (x / voxel_size).round_ties_even() as i32;
-            [q(p[0]), q(p[1]), q(p[2])]
-        })
-        .collect()
 }
 
 /// [`voxelize`] as AnySplat writes it: serial, every sum in point order (torch's
