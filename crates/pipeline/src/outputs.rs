@@ -723,36 +723,32 @@ pub fn write(
     // The scene's PLYs (~400 MB for a 1.1 M-Gaussian static set; the disk writes are serial)
     // are written on a thread of their own while the frames render.
     let scene_dir = dir.join("scene");
+    // On an early return below the scope still joins the PLY thread (its error is then not the
+    // one reported: the first failure is).
     std::thread::scope(|sc| -> Result<()> {
         let plys = sc.spawn(|| write_scene_plys(&scene_dir, &rec.scene, rec.spz, rec.scene4d));
-        let frames = (|| -> Result<()> {
-            in_parallel_chunks(
-                rec.frames.len(),
-                |i| write_frame(&writer, rec, i, k0),
-                |i, fw| {
-                    metas.push((fw.meta, fw.cam_from_world));
-                    media.push(fw.media);
-                    thumbs.extend(fw.thumbs);
-                    progress(i + 1, total);
-                    Ok(())
-                },
-            )?;
-            for (meta, pose) in metas.drain(..) {
-                writer.push_frame(meta, pose);
-            }
-            if !rec.novel_views.is_empty() {
-                let done = rec.frames.len();
-                write_novel_views(&mut writer, rec, held_meta, k0, |i| {
-                    progress(done + i, total)
-                })?;
-            }
-            Ok(())
-        })();
-        let plys = plys
-            .join()
-            .map_err(|_| crate::PipelineError::Invalid("the PLY writer panicked".into()))?;
-        frames?;
-        plys
+        in_parallel_chunks(
+            rec.frames.len(),
+            |i| write_frame(&writer, rec, i, k0),
+            |i, fw| {
+                metas.push((fw.meta, fw.cam_from_world));
+                media.push(fw.media);
+                thumbs.extend(fw.thumbs);
+                progress(i + 1, total);
+                Ok(())
+            },
+        )?;
+        for (meta, pose) in metas.drain(..) {
+            writer.push_frame(meta, pose);
+        }
+        if !rec.novel_views.is_empty() {
+            let done = rec.frames.len();
+            write_novel_views(&mut writer, rec, held_meta, k0, |i| {
+                progress(done + i, total)
+            })?;
+        }
+        plys.join()
+            .map_err(|_| crate::PipelineError::Invalid("the PLY writer panicked".into()))?
     })?;
     write_holdout(&dir, rec)?;
     write_refinement_curve(&dir, rec)?;

@@ -453,23 +453,10 @@ pub fn property_names(degree: usize) -> Vec<String> {
     v
 }
 
-/// One INRIA row (all properties in file order) of Gaussian `i`.
+/// Gaussian `i`'s INRIA row ([`for_each_row_value`]) as a `Vec`.
 fn row(g: &Gaussians<f32>, i: usize) -> Vec<f32> {
-    let k = g.num_coeffs();
-    let mut v = Vec::with_capacity(17 + 3 * (k - 1));
-    v.extend_from_slice(&g.means[3 * i..3 * i + 3]);
-    v.extend_from_slice(&[0.0, 0.0, 0.0]);
-    for ch in 0..3 {
-        v.push(g.sh[i * k * 3 + ch]);
-    }
-    for ch in 0..3 {
-        for kk in 1..k {
-            v.push(g.sh[i * k * 3 + kk * 3 + ch]);
-        }
-    }
-    v.push(g.opacity_logits[i]);
-    v.extend_from_slice(&g.log_scales[3 * i..3 * i + 3]);
-    v.extend_from_slice(&g.quats_wxyz[4 * i..4 * i + 4]);
+    let mut v = Vec::with_capacity(17 + 3 * (g.num_coeffs() - 1));
+    for_each_row_value(g, i, &mut |x| v.push(x));
     v
 }
 
@@ -606,7 +593,8 @@ fn encode_binary_rows(
         });
 }
 
-/// Calls `put` with the values of [`row`] `i`, in its order, without building it.
+/// Calls `put` with each value of Gaussian `i`'s INRIA row (all properties in file order),
+/// without building it: the one definition of the row layout.
 fn for_each_row_value(g: &Gaussians<f32>, i: usize, put: &mut impl FnMut(f32)) {
     let k = g.num_coeffs();
     g.means[3 * i..3 * i + 3].iter().for_each(|&v| put(v));
