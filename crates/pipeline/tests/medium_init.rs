@@ -21,11 +21,23 @@ const BETA_B: [f32; 3] = [0.30, 0.34, 0.28];
 /// of the frame), below them surfaces at depths 1-9 with uniform albedo, quantised to 8 bits
 /// as a recording is. Returns `(rgb, depth, b_inf)` per frame.
 fn frames(seed: u64, frames: usize, water_rows: usize) -> Vec<(Vec<f32>, Vec<f32>, [f32; 3])> {
+    frames_with(seed, frames, water_rows, [0.12, 0.42, 0.30], [0.0; 3])
+}
+
+/// [`frames`] with frame 0's veiling light `b_inf0` (red grows by 0.002 a frame) and the albedo
+/// of channel `c` uniform in `[j_lo[c], 1)`.
+fn frames_with(
+    seed: u64,
+    frames: usize,
+    water_rows: usize,
+    b_inf0: [f32; 3],
+    j_lo: [f32; 3],
+) -> Vec<(Vec<f32>, Vec<f32>, [f32; 3])> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (w, h) = (64, 48);
     (0..frames)
         .map(|f| {
-            let b_inf = [0.12 + 0.002 * f as f32, 0.42, 0.30];
+            let b_inf = [b_inf0[0] + 0.002 * f as f32, b_inf0[1], b_inf0[2]];
             let mut rgb = vec![0.0; 3 * w * h];
             let mut depth = vec![0.0; w * h];
             for p in 0..w * h {
@@ -36,7 +48,7 @@ fn frames(seed: u64, frames: usize, water_rows: usize) -> Vec<(Vec<f32>, Vec<f32
                     let v = if water {
                         b_inf[c]
                     } else {
-                        let j: f32 = rng.gen_range(0.0..1.0);
+                        let j: f32 = rng.gen_range(j_lo[c]..1.0);
                         j * (-BETA_D[c] * z).exp() + b_inf[c] * (1.0 - (-BETA_B[c] * z).exp())
                     };
                     rgb[3 * p + c] = (v * 255.0).round() / 255.0;
@@ -124,4 +136,30 @@ fn without_open_water_the_veiling_light_stays_and_without_surface_nothing_is_est
     );
     // Empty input.
     assert!(estimate(&[], &[]).is_none(), "an estimate from no frame");
+}
+
+#[test]
+fn a_channel_the_dark_pixels_do_not_pin_takes_the_others_backscatter() {
+    // Red veiling light 0.02 under surfaces whose red albedo is at least 0.4: even the darkest
+    // red pixel at 9 m (0.4 e^-4.95 ~ 0.003 plus backscatter) is brighter than what the
+    // backscatter curve can reach at its top, so red's fit saturates.
+    let f = frames_with(11, 4, 8, [0.02, 0.42, 0.30], [0.4, 0.0, 0.0]);
+    let network = vec![[0.02, 0.42, 0.30]; f.len()];
+    let est = estimate(&views(&f), &network).expect("an estimate");
+    eprintln!("{est:?}");
+    let mean_gb = 0.5 * (est.beta_b[1] + est.beta_b[2]);
+    assert!(
+        (est.beta_b[0] - mean_gb).abs() < 1e-6,
+        "red beta_B {} is not the mean of green and blue ({mean_gb})",
+        est.beta_b[0]
+    );
+    for c in 1..3 {
+        let rel = (est.beta_b[c] - BETA_B[c]).abs() / BETA_B[c];
+        assert!(
+            rel < 0.15,
+            "beta_B[{c}] {} against {}",
+            est.beta_b[c],
+            BETA_B[c]
+        );
+    }
 }

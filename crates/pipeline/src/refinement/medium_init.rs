@@ -17,7 +17,9 @@
 //!    frames for the others; the network's when no frame shows open water.
 //! 2. `beta_B`: the darkest pixels at each depth hold backscatter alone (`J ~ 0`), so the 1st
 //!    percentile of each of [`BINS`] depth bins is fitted with `B_inf (1 - exp(-beta_B z))` by
-//!    a search over `beta_B z_med` on a log grid.
+//!    a search over `beta_B z_med` on a log grid. A channel whose best fit is the grid's top
+//!    (its dark envelope at or above its `B_inf` at every depth: the data do not pin it) takes
+//!    the mean of the channels that are pinned.
 //! 3. `beta_D`: with the backscatter removed the mean signal of a depth bin is
 //!    `mean(J) exp(-beta_D z)` when the scene's albedo does not depend on its distance, so
 //!    `-beta_D` is the slope of a line through `(z, ln mean(I - B))` over the bins.
@@ -159,19 +161,24 @@ fn depth_bins(mut s: Vec<(f32, [f32; 3])>) -> Vec<Bin> {
         .collect()
 }
 
+/// Grid points of [`fit_backscatter`]'s search over `beta_B z_med` in `[e^-5, e^4]`.
+const GRID: usize = 400;
+
 /// `beta_B` of channel `c` (step 2): the grid value of `beta_B z_med` in `[e^-5, e^4]` whose
-/// curve `b_inf (1 - exp(-beta_B z))` lies closest to the bins' dark envelope.
-fn fit_backscatter(bins: &[Bin], b_inf: f64, c: usize, z_med: f64) -> f64 {
+/// curve `b_inf (1 - exp(-beta_B z))` lies closest to the bins' dark envelope; `None` when the
+/// best is the grid's top, i.e. the envelope is at or above `b_inf` at every depth (a channel
+/// whose veiling light is darker than its darkest surfaces, red in most water: boulder_201's
+/// red `B_inf` is 0.06), where the data do not pin `beta_B`.
+fn fit_backscatter(bins: &[Bin], b_inf: f64, c: usize, z_med: f64) -> Option<f64> {
     let cost = |k: f64| -> f64 {
         bins.iter()
             .map(|b| (b_inf * (1.0 - (-k * b.z).exp()) - b.dark[c]).powi(2))
             .sum()
     };
-    (0..400)
-        .map(|j| (-5.0 + 9.0 * j as f64 / 399.0).exp() / z_med)
-        .map(|k| (cost(k), k))
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-        .map_or(1.0 / z_med, |(_, k)| k)
+    let (j, k) = (0..GRID)
+        .map(|j| (j, (-5.0 + 9.0 * j as f64 / (GRID - 1) as f64).exp() / z_med))
+        .min_by(|a, b| cost(a.1).total_cmp(&cost(b.1)))?;
+    (j + 1 < GRID).then_some(k)
 }
 
 /// `beta_D` of channel `c` (step 3): minus the least-squares slope of `ln mean(I - B(z))`
@@ -256,11 +263,22 @@ pub fn estimate(frames: &[FrameView<'_>], network_b_inf: &[[f32; 3]]) -> Option<
     zs.sort_by(f64::total_cmp);
     let z_med = zs[zs.len() / 2].max(1e-6);
     let clamp = |k: f64| (k.clamp(1e-3 / z_med, 10.0 / z_med)) as f32;
+    let fitted: [Option<f64>; 3] =
+        std::array::from_fn(|c| fit_backscatter(&bins, mean_b[c], c, z_med));
+    // A channel the data do not pin takes the mean of those they do (backscatter varies far
+    // less across channels than attenuation: 0.20 / 0.16 / 0.14 per m on boulder_201): left
+    // at the grid's top it made every surface look hazy to the open-water prior, which then
+    // thinned the scene (depth AbsRel 0.20 -> 0.73, `docs/BENCHMARKS.md`).
+    let pinned: Vec<f64> = fitted.iter().flatten().copied().collect();
+    let fallback = if pinned.is_empty() {
+        1.0 / z_med
+    } else {
+        pinned.iter().sum::<f64>() / pinned.len() as f64
+    };
     let mut beta_d = [0.0; 3];
     let mut beta_b = [0.0; 3];
     for c in 0..3 {
-        let bb = fit_backscatter(&bins, mean_b[c], c, z_med);
-        beta_b[c] = clamp(bb);
+        beta_b[c] = clamp(fitted[c].unwrap_or(fallback));
         beta_d[c] = clamp(fit_attenuation(&bins, mean_b[c], f64::from(beta_b[c]), c));
     }
     Some(MediumEstimate {
