@@ -49,6 +49,7 @@ pub struct BenchRefineArgs {
 /// against.
 fn bench_refine(a: &BenchRefineArgs) -> Result<()> {
     use nemosplat_pipeline::refine::{guided_filter, guided_filter_reference};
+    let steal = nemosplat_splat::simd::StealMeter::start();
     println!("{}", nemosplat_splat::simd::machine_line());
     println!(
         "nemosplat bench refine: guided filter (colour guide), radius {} of the width, eps 1e-5; {} timed runs per size (median), {} rayon threads",
@@ -90,6 +91,8 @@ fn bench_refine(a: &BenchRefineArgs) -> Result<()> {
             peak as f64 / (w * h) as f64
         );
     }
+    println!();
+    println!("{}", steal.line());
     Ok(())
 }
 
@@ -161,6 +164,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Model(m) => return crate::bench_model_cmd::run(m),
         BenchCommand::Refine(r) => return bench_refine(r),
     };
+    let steal = nemosplat_splat::simd::StealMeter::start();
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
     let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
@@ -239,6 +243,8 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         println!();
         println!("process RSS high-water mark: {:.0} MiB", mib(hwm));
     }
+    println!();
+    println!("{}", steal.line());
     if let Some(p) = &a.json {
         let s = serde_json::to_vec_pretty(&rows)?;
         nemosplat_splat::atomic_write::write_atomic(p, &s)?;

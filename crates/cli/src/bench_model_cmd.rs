@@ -272,6 +272,7 @@ impl Export {
 
 /// Runs the benchmark and prints the table.
 pub fn run(a: &BenchModelArgs) -> Result<()> {
+    let steal = nemosplat_splat::simd::StealMeter::start();
     let mut rows = Vec::new();
     for c in &a.configs {
         rows.push(bench_one(a, c)?);
@@ -280,6 +281,7 @@ pub fn run(a: &BenchModelArgs) -> Result<()> {
         let doc = serde_json::json!({
             "machine": nemosplat_splat::simd::machine_line(),
             "threads": rayon::current_num_threads(),
+            "cpu_steal_share": steal.share(),
             "rows": rows,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
@@ -325,5 +327,7 @@ pub fn run(a: &BenchModelArgs) -> Result<()> {
             );
         }
     }
+    println!();
+    println!("{}", steal.line());
     Ok(())
 }

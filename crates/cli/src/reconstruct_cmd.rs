@@ -171,6 +171,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         ..OracleConfig::default()
     };
     let t0 = std::time::Instant::now();
+    let steal = nemosplat_splat::simd::StealMeter::start();
     let mut rec = oracle::reconstruct(&gt, &cfg)?;
     rec.started = t0;
     if a.spz {
@@ -184,13 +185,14 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
     let scores = oracle::score(&pred, &gt)?;
     let total = t0.elapsed().as_secs_f64();
     println!(
-        "{}: {} frames, {} static Gaussians; {:.2} s ({:.3} s/frame), peak heap {:.0} MiB",
+        "{}: {} frames, {} static Gaussians; {:.2} s ({:.3} s/frame), peak heap {:.0} MiB, {}",
         a.out.display(),
         summary.frames,
         summary.static_gaussians,
         total,
         total / summary.frames.max(1) as f64,
-        crate::alloc::peak() as f64 / (1024.0 * 1024.0)
+        crate::alloc::peak() as f64 / (1024.0 * 1024.0),
+        steal_text(&steal)
     );
     println!(
         "oracle: re-rendered I_obs {:.2} dB, J {:.2} dB (on {:.1} % of pixels), static novel views {}",
@@ -242,6 +244,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         }
     };
     let t0 = std::time::Instant::now();
+    let steal = nemosplat_splat::simd::StealMeter::start();
     let resolved = nemosplat_model::resolve::resolve(&nemosplat_model::resolve::ModelRequest {
         model,
         config: &a.config,
@@ -316,14 +319,15 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
     let summary = write_with_progress(&rec, &a.out, overwrite)?;
     let total = t0.elapsed().as_secs_f64();
     println!(
-        "{}: {} frames, {} static Gaussians; network {:.3} s/frame, total {:.2} s ({:.3} s/frame), peak heap {:.0} MiB",
+        "{}: {} frames, {} static Gaussians; network {:.3} s/frame, total {:.2} s ({:.3} s/frame), peak heap {:.0} MiB, {}",
         a.out.display(),
         n,
         summary.static_gaussians,
         net_s / n.max(1) as f64,
         total,
         total / n.max(1) as f64,
-        crate::alloc::peak() as f64 / (1024.0 * 1024.0)
+        crate::alloc::peak() as f64 / (1024.0 * 1024.0),
+        steal_text(&steal)
     );
     Ok(())
 }
@@ -541,4 +545,11 @@ pub fn write_with_progress(
     })?;
     bar.finish_and_clear();
     Ok(summary)
+}
+
+/// "CPU steal N %" for the last line: on a shared VM the wall time means little without it.
+pub(crate) fn steal_text(m: &nemosplat_splat::simd::StealMeter) -> String {
+    m.share().map_or("CPU steal not measured".into(), |v| {
+        format!("CPU steal {:.0} %", 100.0 * v)
+    })
 }

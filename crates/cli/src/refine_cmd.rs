@@ -29,6 +29,7 @@ pub struct RefineArgs {
 /// Runs `nemosplat refine`.
 pub fn run(a: &RefineArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
+    let steal = nemosplat_splat::simd::StealMeter::start();
     let rcfg = refine_config(&a.refinement)?;
     rcfg.check()?;
     let holdout = a.refinement.holdout_every.map(Holdout::new).transpose()?;
@@ -81,11 +82,12 @@ pub fn run(a: &RefineArgs) -> Result<()> {
     rec.started = t0;
     let summary = write_with_progress(&rec, &a.out, overwrite)?;
     println!(
-        "{}: {} frames, {} static Gaussians, refined in {:.1} s",
+        "{}: {} frames, {} static Gaussians, refined in {:.1} s, {}",
         a.out.display(),
         rec.frames.len(),
         summary.static_gaussians,
-        t0.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64(),
+        crate::reconstruct_cmd::steal_text(&steal)
     );
     Ok(())
 }

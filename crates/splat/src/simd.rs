@@ -141,6 +141,61 @@ pub fn cpu_model() -> String {
     }
 }
 
+/// Total and steal jiffies of `/proc/stat`'s aggregate `cpu` line (`user nice system idle
+/// iowait irq softirq steal ...`; guest time is already inside user), `None` when it is not
+/// such a line.
+fn parse_cpu_line(line: &str) -> Option<(u64, u64)> {
+    let mut it = line.split_whitespace();
+    if it.next()? != "cpu" {
+        return None;
+    }
+    let v: Vec<u64> = it.take(8).map(str::parse).collect::<Result<_, _>>().ok()?;
+    (v.len() == 8).then(|| (v.iter().sum(), v[7]))
+}
+
+fn read_cpu_line() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    parse_cpu_line(stat.lines().next()?)
+}
+
+/// The hypervisor's steal over a stretch of time: the share of the machine's CPU time that its
+/// virtual CPUs were ready but another guest ran (`/proc/stat`). On a shared VM a timing means
+/// little without it: the 2-vCPU Zen 4 of `docs/BENCHMARKS.md` measured 0-47 %, and every
+/// wall time moved with it.
+#[derive(Clone, Copy, Debug)]
+pub struct StealMeter {
+    start: Option<(u64, u64)>,
+}
+
+impl StealMeter {
+    /// Starts measuring now.
+    pub fn start() -> Self {
+        StealMeter {
+            start: read_cpu_line(),
+        }
+    }
+
+    /// Steal share in `[0, 1]` since [`Self::start`]; `None` where `/proc/stat` is missing or
+    /// no time has passed.
+    pub fn share(&self) -> Option<f64> {
+        let (t0, s0) = self.start?;
+        let (t1, s1) = read_cpu_line()?;
+        let dt = t1.checked_sub(t0).filter(|&d| d > 0)?;
+        Some(s1.saturating_sub(s0) as f64 / dt as f64)
+    }
+
+    /// A line for the end of a benchmark table.
+    pub fn line(&self) -> String {
+        match self.share() {
+            Some(s) => format!(
+                "CPU steal during the run: {:.0} % of the machine's time (another guest ran; the timings above are inflated by about 1 / (1 - steal) where the work was CPU-bound)",
+                100.0 * s
+            ),
+            None => "CPU steal during the run: not measured (no /proc/stat)".into(),
+        }
+    }
+}
+
 /// One line naming the machine for a benchmark table: CPU, SIMD level the kernels run, cores.
 pub fn machine_line() -> String {
     format!(
@@ -150,4 +205,33 @@ pub fn machine_line() -> String {
         detect(),
         rayon::current_num_threads()
     )
+}
+
+#[cfg(test)]
+mod steal_tests {
+    use super::parse_cpu_line;
+
+    #[test]
+    fn the_aggregate_cpu_line_gives_total_and_steal() {
+        let line = "cpu  2619810 74240 289468 1311840 12684 0 4933 194346 0 0";
+        assert_eq!(
+            parse_cpu_line(line),
+            Some((
+                2_619_810 + 74_240 + 289_468 + 1_311_840 + 12_684 + 4_933 + 194_346,
+                194_346
+            )),
+            "total and steal of a /proc/stat line"
+        );
+        assert_eq!(
+            parse_cpu_line("cpu0 1 2 3 4 5 6 7 8"),
+            None,
+            "a per-CPU line"
+        );
+        assert_eq!(
+            parse_cpu_line("cpu 1 2 3"),
+            None,
+            "an old kernel's short line"
+        );
+        assert_eq!(parse_cpu_line("cpu 1 2 x 4 5 6 7 8"), None, "not a number");
+    }
 }
