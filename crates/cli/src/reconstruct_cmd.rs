@@ -353,7 +353,7 @@ pub struct RefineFlags {
     /// their defaults); the flags below override it.
     #[arg(long)]
     pub refine_config: Option<PathBuf>,
-    /// Refinement steps (one frame each) [default: 700, half of them at half size: what meets
+    /// Refinement steps (one frame each) [default: 1050, half of them at half size: what meets
     /// 180 s for 48 frames at 320x240 on 2 cores].
     #[arg(long)]
     pub refine_steps: Option<usize>,

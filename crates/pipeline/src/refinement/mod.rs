@@ -124,7 +124,11 @@ impl Holdout {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RefineConfig {
-    /// Optimisation steps (one frame each).
+    /// Optimisation steps (one frame each). 1050 since 2026-12-21 (700 before): on coral_201
+    /// (`refine` of the feed-forward, with `densify_grad` 1e-4) 700 / 1050 / 1400 steps gave
+    /// novel views 31.28 / 31.69 / 31.94 dB, LPIPS 0.233 / 0.192 / 0.171, J_GS 13.54 / 13.97 /
+    /// 14.24 dB in 49 / 73 / 100 s; 1400 took 141-200 s end to end, over the 180 s target in
+    /// the VM's slow hours (`docs/BENCHMARKS.md`).
     pub steps: usize,
     /// Stop after this many seconds even if steps remain.
     pub time_limit_s: Option<f64>,
@@ -154,7 +158,8 @@ pub struct RefineConfig {
     pub lr_scale: f64,
     /// A further factor on the dynamic Gaussians' rates (all of them, means included): each
     /// frame's dynamic set is stepped only when its frame is drawn, about `steps / frames`
-    /// times (15 at the defaults for 48 frames), where the static set is stepped every step.
+    /// times (22 at the defaults for 48 frames; the factor was
+    /// measured at 700 steps), where the static set is stepped every step.
     /// 3 measured on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
     /// 0.122 -> 0.116, J_GS 18.00 -> 18.13 dB (`docs/BENCHMARKS.md`).
     pub dynamic_lr_scale: f64,
@@ -165,7 +170,9 @@ pub struct RefineConfig {
     pub densify_until: f64,
     pub densify_every: usize,
     /// Mean screen-space gradient (gsplat's NDC-scaled units) above which a Gaussian is cloned
-    /// (small) or split (large; 3DGS: 0.0002).
+    /// (small) or split (large). 3DGS's 0.0002 grew coral_201's static set from 28k to 32k in
+    /// 1400 steps; 0.0001 grows it to 54k, what its fine coral branches need (LPIPS 0.185 ->
+    /// 0.171 at 1400 steps).
     pub densify_grad: f32,
     /// At most this many static Gaussians (densification stops there).
     pub max_gaussians: usize,
@@ -203,7 +210,7 @@ pub struct RefineConfig {
 impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
-            steps: 700,
+            steps: 1050,
             time_limit_s: None,
             seed: 0,
             max_width: 320,
@@ -220,7 +227,7 @@ impl Default for RefineConfig {
             densify_from: 0.1,
             densify_until: 0.6,
             densify_every: 100,
-            densify_grad: 0.0002,
+            densify_grad: 0.0001,
             max_gaussians: 200_000,
             init_gaussians: 60_000,
             prune_opacity: 0.005,
