@@ -266,9 +266,8 @@ pub fn estimate(frames: &[FrameView<'_>], network_b_inf: &[[f32; 3]]) -> Option<
     let fitted: [Option<f64>; 3] =
         std::array::from_fn(|c| fit_backscatter(&bins, mean_b[c], c, z_med));
     // A channel the data do not pin takes the mean of those they do (backscatter varies far
-    // less across channels than attenuation: 0.20 / 0.16 / 0.14 per m on boulder_201): left
-    // at the grid's top it made every surface look hazy to the open-water prior, which then
-    // thinned the scene (depth AbsRel 0.20 -> 0.73, `docs/BENCHMARKS.md`).
+    // less across channels than attenuation: 0.20 / 0.16 / 0.14 per m on boulder_201); the
+    // grid's top is no estimate (boulder_201's red came out 9.3 per unit against a true ~1).
     let pinned: Vec<f64> = fitted.iter().flatten().copied().collect();
     let fallback = if pinned.is_empty() {
         1.0 / z_med
