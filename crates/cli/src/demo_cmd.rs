@@ -25,7 +25,7 @@ pub struct DemoArgs {
     /// Optional text prompt for the dynamic mask.
     #[arg(long)]
     pub prompt: Option<String>,
-    /// Also run the test-time refinement (`reconstruct --refine`, about 2 more minutes).
+    /// Also run the test-time refinement (`reconstruct --refine`, about 2-3 more minutes on 2 cores).
     #[arg(long)]
     pub refine: bool,
 }
