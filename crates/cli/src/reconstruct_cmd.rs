@@ -192,7 +192,7 @@ pub fn run(a: &ReconstructArgs) -> Result<()> {
         total,
         total / summary.frames.max(1) as f64,
         crate::alloc::peak() as f64 / (1024.0 * 1024.0),
-        steal_text(&steal)
+        steal.short()
     );
     println!(
         "oracle: re-rendered I_obs {:.2} dB, J {:.2} dB (on {:.1} % of pixels), static novel views {}",
@@ -327,7 +327,7 @@ fn run_network(a: &ReconstructArgs, overwrite: Overwrite) -> Result<()> {
         total,
         total / n.max(1) as f64,
         crate::alloc::peak() as f64 / (1024.0 * 1024.0),
-        steal_text(&steal)
+        steal.short()
     );
     Ok(())
 }
@@ -546,11 +546,4 @@ pub fn write_with_progress(
     })?;
     bar.finish_and_clear();
     Ok(summary)
-}
-
-/// "CPU steal N %" for the last line: on a shared VM the wall time means little without it.
-pub(crate) fn steal_text(m: &nemosplat_splat::simd::StealMeter) -> String {
-    m.share().map_or("CPU steal not measured".into(), |v| {
-        format!("CPU steal {:.0} %", 100.0 * v)
-    })
 }

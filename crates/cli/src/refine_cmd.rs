@@ -87,7 +87,7 @@ pub fn run(a: &RefineArgs) -> Result<()> {
         rec.frames.len(),
         summary.static_gaussians,
         t0.elapsed().as_secs_f64(),
-        crate::reconstruct_cmd::steal_text(&steal)
+        steal.short()
     );
     Ok(())
 }

@@ -184,6 +184,13 @@ impl StealMeter {
         Some(s1.saturating_sub(s0) as f64 / dt as f64)
     }
 
+    /// "CPU steal N %", for a command's last line.
+    pub fn short(&self) -> String {
+        self.share().map_or("CPU steal not measured".into(), |v| {
+            format!("CPU steal {:.0} %", 100.0 * v)
+        })
+    }
+
     /// A line for the end of a benchmark table.
     pub fn line(&self) -> String {
         match self.share() {

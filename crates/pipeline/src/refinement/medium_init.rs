@@ -175,9 +175,12 @@ fn fit_backscatter(bins: &[Bin], b_inf: f64, c: usize, z_med: f64) -> Option<f64
             .map(|b| (b_inf * (1.0 - (-k * b.z).exp()) - b.dark[c]).powi(2))
             .sum()
     };
-    let (j, k) = (0..GRID)
-        .map(|j| (j, (-5.0 + 9.0 * j as f64 / (GRID - 1) as f64).exp() / z_med))
-        .min_by(|a, b| cost(a.1).total_cmp(&cost(b.1)))?;
+    let (_, j, k) = (0..GRID)
+        .map(|j| {
+            let k = (-5.0 + 9.0 * j as f64 / (GRID - 1) as f64).exp() / z_med;
+            (cost(k), j, k)
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))?;
     (j + 1 < GRID).then_some(k)
 }
 

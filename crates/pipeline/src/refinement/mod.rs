@@ -158,9 +158,8 @@ pub struct RefineConfig {
     pub lr_scale: f64,
     /// A further factor on the dynamic Gaussians' rates (all of them, means included): each
     /// frame's dynamic set is stepped only when its frame is drawn, about `steps / frames`
-    /// times (22 at the defaults for 48 frames; the factor was
-    /// measured at 700 steps), where the static set is stepped every step.
-    /// 3 measured on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
+    /// times (22 at the defaults for 48 frames), where the static set is stepped every step.
+    /// 3, measured at 700 steps on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
     /// 0.122 -> 0.116, J_GS 18.00 -> 18.13 dB (`docs/BENCHMARKS.md`).
     pub dynamic_lr_scale: f64,
     /// Highest SH degree, reached step by step over the first half.
