@@ -3,8 +3,8 @@
 # scripts/evaluate_default.sh (seeds 201 and 202 of each preset, 48 frames at 320x240), scored
 # by `nemosplat benchmark` against the same baselines, with the feed-forward reconstruction as
 # an ablation row when OUT/full holds it (scripts/evaluate_default.sh writes it), and the
-# refinement's own ablations (no medium, no camera refinement, and the split update switched
-# on, which is off by default) on the seed-201 sequences with ABLATIONS=1.
+# refinement's own ablations (no medium, no camera refinement, no split update) on the seed-201
+# sequences with ABLATIONS=1.
 # Usage: scripts/evaluate_refined.sh [MODEL] [OUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,7 +27,7 @@ for preset in boulder coral deepsea; do
           "--refine-$ab" off --out "$OUT/refined_no_$ab/$name" --force
       done
       "$BIN" reconstruct "$gt" --model "$MODEL" --novel-stamps-from "$gt" --refine \
-        --refine-split on --out "$OUT/refined_split/$name" --force
+        --refine-split off --out "$OUT/refined_no_split/$name" --force
     fi
   done
 done
@@ -35,6 +35,6 @@ ablations=()
 [ -d "$OUT/full" ] && ablations+=(--ablation "feed-forward=$OUT/full")
 if [ "${ABLATIONS:-0}" = 1 ]; then
   for ab in medium camera; do ablations+=(--ablation "no $ab=$OUT/refined_no_$ab"); done
-  ablations+=(--ablation "split update on=$OUT/refined_split")
+  ablations+=(--ablation "no split update=$OUT/refined_no_split")
 fi
 "$BIN" benchmark --pred "$OUT/refined" --gt "$OUT/gt" --out "$OUT/refined" "${ablations[@]}"

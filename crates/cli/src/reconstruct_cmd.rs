@@ -371,9 +371,11 @@ pub struct RefineFlags {
     /// [default: on]
     #[arg(long, value_enum)]
     pub refine_medium: Option<ToggleArg>,
-    /// The multi-view split update [default: off; it lowers the mask IoU as built].
+    /// The multi-view split update: `to-static` (dynamic Gaussians the neighbouring frames
+    /// agree with join the static set; `on` is its old name), `to-dynamic` (pixels they
+    /// contradict get dynamic Gaussians), `both`, `off` [default: to-dynamic].
     #[arg(long, value_enum)]
-    pub refine_split: Option<ToggleArg>,
+    pub refine_split: Option<SplitUpdate>,
     /// Frame-to-frame pose tracking before the refinement, with the static set rebuilt in the
     /// tracked poses: `direct` (image alignment, follows fast motion), `photometric` (the
     /// rasterizer's pose gradient alone, slow paths), `off` (the network's poses and static set
@@ -434,12 +436,8 @@ pub fn refine_config(a: &RefineFlags) -> Result<RefineConfig> {
     if let Some(m) = a.refine_medium_init {
         c.medium_init = m;
     }
-    if let Some(t) = a.refine_split {
-        c.split = if on(t) {
-            SplitUpdate::Consistency
-        } else {
-            SplitUpdate::Off
-        };
+    if let Some(s) = a.refine_split {
+        c.split = s;
     }
     Ok(c)
 }

@@ -648,9 +648,9 @@ fn write_report(dir: &Path, rec: &Reconstruction, summary: &Summary) -> Result<(
     }
     if let Some(r) = &rec.refinement {
         md.push_str(&format!(
-            "\n## Refinement\n\n{} steps at {}x{}; static Gaussians {} -> {} ({} moved from the dynamic sets); focal length {:.1} -> {:.1} px.\n\n![loss](report/refinement_loss.png)\n\n| refinement phase | seconds |\n|---|---:|\n",
+            "\n## Refinement\n\n{} steps at {}x{}; static Gaussians {} -> {} ({} moved from the dynamic sets, {} dynamic ones made for pixels the static scene cannot explain); focal length {:.1} -> {:.1} px.\n\n![loss](report/refinement_loss.png)\n\n| refinement phase | seconds |\n|---|---:|\n",
             r.steps_done, r.working_size.0, r.working_size.1, r.static_before, r.static_after,
-            r.moved_to_static, r.focal_before, r.focal_after
+            r.moved_to_static, r.made_dynamic, r.focal_before, r.focal_after
         ));
         for (p, s) in &r.timings_s {
             md.push_str(&format!("| {p} | {s:.2} |\n"));

@@ -851,3 +851,85 @@ fn photometric_tracking_recovers_cameras_that_did_not_move() {
 fn direct_tracking_recovers_cameras_that_did_not_move() {
     tracking_recovers_cameras_that_did_not_move(PoseTracking::Direct, 0.67);
 }
+
+/// The network's miss of a moving animal: the oracle's reconstruction with every dynamic
+/// Gaussian put into the static set and every dynamic probability zeroed. The split update
+/// `to_dynamic` must give dynamic Gaussians back, most of them on the moving animals (their
+/// centres projected into their own frame inside the true dynamic mask grown by 2 px), and
+/// none with `off`.
+#[test]
+fn pixels_the_static_scene_cannot_explain_become_dynamic() {
+    use nemosplat_data::MaskKind;
+    use nemosplat_pipeline::refinement::SplitUpdate;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("gt");
+    let cfg = SynthConfig {
+        frames: 16,
+        width: 96,
+        height: 72,
+        seed: 5,
+        heldout_every: 0,
+        ..SynthConfig::new(Preset::Coral)
+    };
+    synthesise(&cfg, &dir, Overwrite::Refuse, |_, _| {}).unwrap();
+    let gt = Sequence::open(&dir).unwrap();
+    let recorded: Vec<Vec<f32>> = (0..gt.len())
+        .map(|i| gt.rgb(Layer::Images, i).unwrap().data)
+        .collect();
+    let mut start = oracle(&gt);
+    let mut s = start.scene.static_set().clone();
+    for d in start.scene.dynamic.iter_mut() {
+        s.extend(d).unwrap();
+        *d = d.select(&[]);
+    }
+    start.scene.set_static(s);
+    for f in start.frames.iter_mut() {
+        let mut m = f.maps.load(96, 72).unwrap();
+        m.dynamic_prob.iter_mut().for_each(|p| *p = 0.0);
+        f.maps = nemosplat_pipeline::outputs::MapsStore::Memory(Box::new(m));
+    }
+    let run = |split: SplitUpdate| {
+        let cfg = RefineConfig {
+            steps: 1,
+            split,
+            track: PoseTracking::Off,
+            ..RefineConfig::default()
+        };
+        let mut rec = start.clone();
+        let report = refine(&mut rec, &recorded, None, &cfg, |_, _, _| {}).unwrap();
+        (rec, report)
+    };
+    let (_, off) = run(SplitUpdate::Off);
+    assert_eq!(off.made_dynamic, 0, "off makes nothing dynamic");
+    let (rec, report) = run(SplitUpdate::ToDynamic);
+    let (mut on_animal, mut total) = (0usize, 0usize);
+    for (i, d) in rec.scene.dynamic.iter().enumerate() {
+        let truth = gt.mask(MaskKind::Dynamic, i).unwrap().unwrap();
+        let grown = nemosplat_pipeline::oracle::dilate(&truth, 96, 72, 2);
+        let cam = &rec.scene.frames[i].camera;
+        let v = &cam.cam_from_world;
+        for g in 0..d.len() {
+            let x = &d.means[3 * g..3 * g + 3];
+            let c = [0, 1, 2].map(|a| v[a][0] * x[0] + v[a][1] * x[1] + v[a][2] * x[2] + v[a][3]);
+            let (u, w) = (cam.fx * c[0] / c[2] + cam.cx, cam.fy * c[1] / c[2] + cam.cy);
+            total += 1;
+            if c[2] > 0.0 && u >= 0.0 && w >= 0.0 && u < 96.0 && w < 72.0 {
+                on_animal += usize::from(grown[w as usize * 96 + u as usize]);
+            }
+        }
+    }
+    eprintln!(
+        "made dynamic: {} ({} in the sets), {on_animal} on the animals",
+        report.made_dynamic, total
+    );
+    assert_eq!(total, report.made_dynamic, "the sets hold what was made");
+    assert!(
+        report.made_dynamic >= 20,
+        "too few made dynamic: {}",
+        report.made_dynamic
+    );
+    assert!(
+        on_animal * 10 >= total * 6,
+        "{on_animal} of {total} made-dynamic Gaussians on the moving animals"
+    );
+}

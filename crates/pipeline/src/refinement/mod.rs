@@ -11,12 +11,16 @@
 //! (clone, split, prune; a cap on the count), coarse-to-fine resolution.
 //!
 //! Before it, when asked (`track`), the cameras are tracked frame to frame and the static set is
-//! rebuilt in the tracked poses ([`track`]): the shipped network's cameras barely move.
+//! rebuilt in the tracked poses ([`track`]): the shipped network's cameras barely move. Then
+//! the split is revised from multi-view consistency ([`split`], [`SplitUpdate`]): pixels the
+//! network calls static that the neighbouring frames contradict get dynamic Gaussians. A
+//! temporal smoothness prior between neighbouring frames' dynamic sets ([`temporal`]) is there,
+//! off by default (measured, `RefineConfig::temporal`).
 //!
 //! Held-out frames ([`Holdout`]) are never fitted: only their own pose is, against their
-//! pixels, with the scene frozen ([`fit_pose`]). What it does not do (yet): a temporal prior
-//! between neighbouring frames' dynamic sets, LPIPS in the loss, L_J (with the formation model
-//! inside the rendering loss it restates that loss for fixed geometry).
+//! pixels, with the scene frozen ([`fit_pose`]). What it does not do (yet): LPIPS in the loss,
+//! L_J (with the formation model inside the rendering loss it restates that loss for fixed
+//! geometry).
 
 pub mod adam;
 pub mod budget;
@@ -24,6 +28,8 @@ pub mod direct;
 pub mod medium_field;
 pub mod medium_init;
 pub mod objective;
+mod split;
+pub mod temporal;
 pub mod track;
 
 use crate::outputs::Reconstruction;
@@ -82,18 +88,30 @@ pub enum MediumInit {
     Network,
 }
 
-/// Whether the static / dynamic split is revised from multi-view consistency.
+/// Whether, and which way, the static / dynamic split is revised from multi-view consistency
+/// ([`split`]). In every mode but `Off` the written dynamic masks fuse the refined scene's
+/// dynamic coverage with the network's probability ([`fuse_evidence`]).
 ///
-/// Off by default: measured on boulder_201 (`docs/BENCHMARKS.md`), the update as built lowers
-/// the dynamic-mask IoU from 0.795 to 0.565 and changes the novel views by less than 0.03 dB.
+/// `ToDynamic` by default since 2026-12-22: on the six held-out sequences (`docs/BENCHMARKS.md`)
+/// it took LPIPS from 0.106 to 0.088 (lower on all six), the novel views from 32.69 to 32.75 dB
+/// and the mask IoU from 0.567 to 0.573. Moving dynamic Gaussians to the static set lowered
+/// boulder_201's IoU from 0.795 to 0.565 and changed its novel views by less than 0.03 dB.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum SplitUpdate {
     /// Dynamic Gaussians that neighbouring frames see where and as they are join the static
-    /// set; the written masks fuse the refined dynamic coverage with the network's probability.
-    Consistency,
-    /// The network's split and masks stay.
+    /// set.
+    #[serde(alias = "consistency")]
+    #[cfg_attr(feature = "clap", value(alias = "on"))]
+    ToStatic,
+    /// Pixels the network calls static that neighbouring frames contradict (they see through
+    /// them, or see another colour there) get dynamic Gaussians of their own frame.
     #[default]
+    ToDynamic,
+    /// Both, `ToStatic` first.
+    Both,
+    /// The network's split and masks stay.
     Off,
 }
 
@@ -162,6 +180,14 @@ pub struct RefineConfig {
     /// 3, measured at 700 steps on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
     /// 0.122 -> 0.116, J_GS 18.00 -> 18.13 dB (`docs/BENCHMARKS.md`).
     pub dynamic_lr_scale: f64,
+    /// Weight `lambda` of the temporal smoothness prior between neighbouring fitted frames'
+    /// dynamic sets ([`temporal`]); 0 turns it off, the default: at 1.0 (`refine` of the
+    /// feed-forward, split update off, 2026-12-22) coral_201's novel views went 31.69 -> 31.61
+    /// dB, LPIPS 0.192 -> 0.195, boulder_201's 36.26 -> 35.87 dB, 0.051 -> 0.054: a held-out view
+    /// shows its nearest fitted frame's dynamic set, which the prior fits less to that frame.
+    pub temporal: f64,
+    /// The prior's link radius as a fraction of the scene scale (the median surface depth).
+    pub temporal_radius: f64,
     /// Highest SH degree, reached step by step over the first half.
     pub sh_degree: usize,
     /// Adaptive density control: from, until (fractions of the steps), every (steps).
@@ -222,6 +248,8 @@ impl Default for RefineConfig {
             open_water: 0.1,
             lr_scale: 4.0,
             dynamic_lr_scale: 3.0,
+            temporal: 0.0,
+            temporal_radius: 0.05,
             sh_degree: 3,
             densify_from: 0.1,
             densify_until: 0.6,
@@ -235,7 +263,7 @@ impl Default for RefineConfig {
             camera: CameraRefine::PosesAndFocal,
             medium: MediumRefine::Physical,
             medium_init: MediumInit::VeilingLight,
-            split: SplitUpdate::Off,
+            split: SplitUpdate::ToDynamic,
             holdout_pose_steps: 60,
             track: PoseTracking::Direct,
             track_steps: 30,
@@ -270,6 +298,12 @@ impl RefineConfig {
                 self.dynamic_lr_scale
             ));
         }
+        if !(self.temporal.is_finite() && self.temporal >= 0.0) {
+            return bad(format!(
+                "temporal {} must be zero or positive",
+                self.temporal
+            ));
+        }
         if self.sh_degree > 4 {
             return bad(format!("sh_degree {} is above 4", self.sh_degree));
         }
@@ -278,6 +312,7 @@ impl RefineConfig {
             ("dssim", self.dssim),
             ("densify_from", self.densify_from),
             ("densify_until", self.densify_until),
+            ("temporal_radius", self.temporal_radius),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return bad(format!("{name} = {v} must be in [0, 1]"));
@@ -299,6 +334,8 @@ pub struct RefineReport {
     pub static_after: usize,
     /// Dynamic Gaussians moved to the static set by the split update.
     pub moved_to_static: usize,
+    /// Dynamic Gaussians the split update made for pixels the static scene cannot explain.
+    pub made_dynamic: usize,
     pub focal_before: f64,
     pub focal_after: f64,
     pub working_size: (usize, usize),
@@ -1002,92 +1039,6 @@ pub fn floor_to_footprint(g: &mut Gaussians<f32>, cam: &Camera<f32>, px: f64) {
     }
 }
 
-/// Colour of a Gaussian's SH DC term (view-independent part), `[3]`.
-fn dc_colour(g: &Gaussians<f32>, i: usize) -> [f32; 3] {
-    let k3 = 3 * g.num_coeffs();
-    let c0 = nemosplat_splat::sh::SH_C0 as f32;
-    [0, 1, 2].map(|c| (0.5 + c0 * g.sh[k3 * i + c]).clamp(0.0, 1.0))
-}
-
-/// The split update: a dynamic Gaussian of frame `i` joins the static set when at least two of
-/// the fitted frames within two of it see it (in view, not behind the network's surface by more
-/// than 5 %) and two thirds of those record, at its projection, the colour it would show there
-/// through their water (mean absolute difference under 0.06). A moving animal is elsewhere in
-/// the neighbours, so its Gaussians stay dynamic. Returns how many moved.
-fn split_update(pp: &mut Prepared, fitted: &[usize]) -> usize {
-    let p = &mut pp.params;
-    let (w, h) = pp.work;
-    let mut moved = 0;
-    for (fi, &i) in fitted.iter().enumerate() {
-        let g = &p.dynamic[i];
-        if g.is_empty() {
-            continue;
-        }
-        let neigh: Vec<usize> = fitted[fi.saturating_sub(2)..(fi + 3).min(fitted.len())]
-            .iter()
-            .copied()
-            .filter(|&j| j != i)
-            .collect();
-        let cams: Vec<Camera<f32>> = neigh.iter().map(|&j| p.camera(j, w, h)).collect();
-        let mut to_static = Vec::new();
-        let mut stay = Vec::new();
-        for gi in 0..g.len() {
-            let x = [g.means[3 * gi], g.means[3 * gi + 1], g.means[3 * gi + 2]];
-            let col = dc_colour(g, gi);
-            let (mut seen, mut agree) = (0, 0);
-            for (cam, &j) in cams.iter().zip(&neigh) {
-                let v = &cam.cam_from_world;
-                let c =
-                    [0, 1, 2].map(|a| v[a][0] * x[0] + v[a][1] * x[1] + v[a][2] * x[2] + v[a][3]);
-                if c[2] <= 1e-4 {
-                    continue;
-                }
-                let u = cam.fx * c[0] / c[2] + cam.cx;
-                let vv = cam.fy * c[1] / c[2] + cam.cy;
-                if !(u >= 0.0 && vv >= 0.0 && u < w as f32 && vv < h as f32) {
-                    continue;
-                }
-                let q = vv as usize * w + u as usize;
-                let d = pp.frames[j].prior[0][q];
-                if d > 0.0 && c[2] > 1.05 * d {
-                    continue;
-                }
-                seen += 1;
-                let b = p.medium.b_inf(j);
-                let lbd = &p.medium.log_beta_d[3 * j..3 * j + 3];
-                let lbb = &p.medium.log_beta_b[3 * j..3 * j + 3];
-                let err: f32 = (0..3)
-                    .map(|ch| {
-                        let z = c[2];
-                        let pred = col[ch] * (-lbd[ch].exp() * z).exp()
-                            + b[ch] * (1.0 - (-lbb[ch].exp() * z).exp());
-                        (pred - pp.frames[j].target[0][3 * q + ch]).abs()
-                    })
-                    .sum::<f32>()
-                    / 3.0;
-                if err < 0.06 {
-                    agree += 1;
-                }
-            }
-            if seen >= 2 && 3 * agree >= 2 * seen {
-                to_static.push(gi);
-            } else {
-                stay.push(gi);
-            }
-        }
-        if to_static.is_empty() {
-            continue;
-        }
-        moved += to_static.len();
-        let take = |g: &Gaussians<f32>, idx: &[usize]| g.select(idx.iter().copied());
-        let moving = take(g, &to_static);
-        let kept = take(g, &stay);
-        p.static_g = concat(&p.static_g, &moving);
-        p.dynamic[i] = kept;
-    }
-    moved
-}
-
 /// Per-frame pose and focal optimiser state.
 struct CameraAdam {
     poses: Vec<Adam>,
@@ -1109,9 +1060,19 @@ fn optimise(
         working_size: pp.work,
         ..Default::default()
     };
-    if cfg.split == SplitUpdate::Consistency {
-        report.moved_to_static = split_update(pp, fitted);
+    if matches!(cfg.split, SplitUpdate::ToStatic | SplitUpdate::Both) {
+        report.moved_to_static = split::dynamic_to_static(pp, fitted);
     }
+    if matches!(cfg.split, SplitUpdate::ToDynamic | SplitUpdate::Both) {
+        report.made_dynamic = split::unexplained_to_dynamic(pp, fitted);
+    }
+    if cfg.split != SplitUpdate::Off {
+        report.timings_s.push((
+            "refinement: split update".into(),
+            t0.elapsed().as_secs_f64(),
+        ));
+    }
+    let t_opt = Instant::now();
     let p = &mut pp.params;
     let mut st_static = GaussAdam::new(&p.static_g);
     let mut st_dyn: Vec<GaussAdam> = p.dynamic.iter().map(GaussAdam::new).collect();
@@ -1162,9 +1123,13 @@ fn optimise(
             depth_expected: Some(&fl.d_depth_expected),
         };
         let tb = Instant::now();
-        let gr = render_backward(&g, &cam, &RenderSettings::default(), &r, &cot)?;
+        let mut gr = render_backward(&g, &cam, &RenderSettings::default(), &r, &cot)?;
         let tu = Instant::now();
         STEP_TIMES.with(|t| t.borrow_mut()[2] += (tu - tb).as_secs_f64());
+        let ns = p.static_g.len();
+        if cfg.temporal > 0.0 {
+            add_temporal_prior(&mut gr, ns, p, fitted, i, cfg, extent);
+        }
         let lr = cfg.lr_scale as f32;
         let rates = Rates {
             means: 1.6e-4 * extent * (0.01f32).powf(frac),
@@ -1175,7 +1140,6 @@ fn optimise(
             sh_rest: 2.5e-3 / 20.0 * lr,
         };
         let ndc = (0.5 * size.0 as f32, 0.5 * size.1 as f32);
-        let ns = p.static_g.len();
         step_gaussians(&mut p.static_g, &mut st_static, &gr, 0, &rates, active, ndc);
         step_gaussians(
             &mut p.dynamic[i],
@@ -1277,9 +1241,51 @@ fn optimise(
     report.focal_after = p.fx;
     report.timings_s.push((
         "refinement: optimisation".into(),
-        t0.elapsed().as_secs_f64(),
+        t_opt.elapsed().as_secs_f64(),
     ));
     Ok(report)
+}
+
+/// Adds the temporal prior's gradient ([`temporal`]) of fitted frame `i`'s dynamic set, against
+/// the previous and next fitted frames' sets, to `gr` (a render of the static set, `ns`
+/// Gaussians, followed by frame `i`'s dynamic set).
+fn add_temporal_prior(
+    gr: &mut nemosplat_splat::Gradients<f32>,
+    ns: usize,
+    p: &SceneParams,
+    fitted: &[usize],
+    i: usize,
+    cfg: &RefineConfig,
+    extent: f32,
+) {
+    let Some(pos) = fitted.iter().position(|&f| f == i) else {
+        return;
+    };
+    let neighbours: Vec<&Gaussians<f32>> = [pos.checked_sub(1), Some(pos + 1)]
+        .into_iter()
+        .flatten()
+        .filter_map(|q| fitted.get(q))
+        .map(|&j| &p.dynamic[j])
+        .collect();
+    let own = &p.dynamic[i];
+    let radius = cfg.temporal_radius * f64::from(extent);
+    let tp = temporal::temporal_prior(own, &neighbours, radius, cfg.temporal);
+    let k3 = 3 * own.num_coeffs();
+    for a in 0..own.len() {
+        let gi = ns + a;
+        for d in 0..3 {
+            gr.means[3 * gi + d] += tp.grad.means[3 * a + d];
+            gr.log_scales[3 * gi + d] += tp.grad.log_scales[3 * a + d];
+            gr.sh[k3 * gi + d] += tp.grad.sh_dc[3 * a + d];
+        }
+        gr.opacity_logits[gi] += tp.grad.opacity_logits[a];
+    }
+    tracing::trace!(
+        frame = i,
+        loss = tp.loss,
+        links = tp.links,
+        "temporal prior"
+    );
 }
 
 /// Fits each held-out frame's pose alone (scene frozen) with the medium and dynamic set of its
@@ -1500,7 +1506,7 @@ fn write_back(
             })
             .collect();
         maps.water = open;
-        if cfg.split == SplitUpdate::Consistency {
+        if cfg.split != SplitUpdate::Off {
             let dyn_alpha = coverage(&pp.params.dynamic[near])?;
             maps.dynamic_prob = pp.net_prob[i]
                 .iter()
