@@ -105,11 +105,11 @@ pub enum SplitUpdate {
     #[serde(alias = "consistency")]
     #[cfg_attr(feature = "clap", value(alias = "on"))]
     ToStatic,
-    /// Pixels the network calls static that neighbouring frames contradict (they see through
-    /// them, or see another colour there) get dynamic Gaussians of their own frame.
+    /// Pixels the network calls static that neighbouring frames contradict (they see the place
+    /// and record another colour there) get dynamic Gaussians of their own frame.
     #[default]
     ToDynamic,
-    /// Both, `ToStatic` first.
+    /// Both, to-static first.
     Both,
     /// The network's split and masks stay.
     Off,

@@ -31,7 +31,9 @@ const NETWORK_DYNAMIC: f32 = 0.5;
 /// Neighbours of the move to the static set: the two fitted frames before and after.
 const NEAR: [isize; 4] = [-2, -1, 1, 2];
 /// Neighbours of the move to the dynamic sets, farther apart: an animal large against its own
-/// motion (a diver's body) still covers its own place two frames later.
+/// motion (a diver's body) still covers its own place two frames later. Adding -9 and 9 was
+/// measured (coral_201, boulder_202): LPIPS 0.152 -> 0.145 and 0.041 -> 0.038, but the mask IoU
+/// 0.327 -> 0.320 and 0.568 -> 0.535 (more static pixels flagged); not kept.
 const WIDE: [isize; 4] = [-6, -3, 3, 6];
 /// Opacity of a Gaussian made for an unexplained pixel (the network's dynamic ones are opaque).
 const NEW_OPACITY: f32 = 0.9;
