@@ -185,6 +185,7 @@ pub struct RefineConfig {
     /// feed-forward, split update off, 2026-12-22) coral_201's novel views went 31.69 -> 31.61
     /// dB, LPIPS 0.192 -> 0.195, boulder_201's 36.26 -> 35.87 dB, 0.051 -> 0.054: a held-out view
     /// shows its nearest fitted frame's dynamic set, which the prior fits less to that frame.
+    /// At 0.1 (split update `to_dynamic`) within 0.05 dB and 0.002 LPIPS of 0 on both.
     pub temporal: f64,
     /// The prior's link radius as a fraction of the scene scale (the median surface depth).
     pub temporal_radius: f64,
