@@ -3,7 +3,8 @@
 //! record where a point of frame `i` would be.
 //!
 //! A point `x` of frame `i` with water-free colour `c` is *seen* by a neighbouring fitted frame
-//! `j` (one of the two before and after `i`) when it projects into `j`'s view and is not behind
+//! `j` (for [`dynamic_to_static`] the two before and after `i`, for [`unexplained_to_dynamic`]
+//! those 3 and 6 places away) when it projects into `j`'s view and is not behind
 //! the network's surface there by more than 5 %; `j` *agrees* when it records, at that pixel,
 //! the colour `c` shows through `j`'s water at `x`'s distance (mean absolute difference under
 //! 0.06). A static surface agrees in every neighbour that sees it; a moving animal does not,
@@ -194,18 +195,16 @@ fn despeckle(flag: &[bool], w: usize, h: usize) -> Vec<bool> {
     out
 }
 
-/// The pixels of fitted frame `fitted[fi]` that the static scene cannot explain, `[h, w]`
-/// at the working size (see the module's doc). Excluding the network depth's silhouettes
-/// (within a pixel of a 10 % step, here and in the neighbours) was measured and dropped: on
-/// coral_201 and boulder_202 the mask IoU rose by 0.003 / 0.006 and LPIPS fell back by 0.004
-/// / 0.001.
-fn unexplained(pp: &Prepared, fitted: &[usize], fi: usize) -> Vec<bool> {
+/// The pixels of fitted frame `i` that the static scene cannot explain, `[h, w]` at the
+/// working size (see the module's doc); `points`: the frame's pixels lifted by the network's
+/// depth, `[h * w, 3]`. Excluding the network depth's silhouettes (within a pixel of a 10 %
+/// step, here and in the neighbours) was measured and dropped: on coral_201 and boulder_202 the
+/// mask IoU rose by 0.003 / 0.006 and LPIPS fell back by 0.004 / 0.001.
+fn unexplained(pp: &Prepared, fitted: &[usize], fi: usize, points: &[f32]) -> Vec<bool> {
     let (w, h) = pp.work;
     let (iw, ih) = pp.params.input_size;
     let i = fitted[fi];
-    let cam = pp.params.camera(i, w, h);
     let (neigh, cams) = neighbours(pp, fitted, fi, &WIDE);
-    let world_from_cam = invert_rigid(&cam.cam_from_world);
     let mut flag = vec![false; w * h];
     for y in 0..h {
         for x in 0..w {
@@ -219,7 +218,7 @@ fn unexplained(pp: &Prepared, fitted: &[usize], fi: usize) -> Vec<bool> {
             if pp.net_prob[i][iy * iw + ix] >= NETWORK_DYNAMIC {
                 continue;
             }
-            let xw = unproject(&cam, &world_from_cam, x, y, d);
+            let xw = [points[3 * q], points[3 * q + 1], points[3 * q + 2]];
             let col = water_free(pp, i, q, d);
             let (seen, agree) = votes(pp, &neigh, &cams, xw, col);
             flag[q] = seen >= 2 && 3 * agree <= seen;
@@ -228,73 +227,73 @@ fn unexplained(pp: &Prepared, fitted: &[usize], fi: usize) -> Vec<bool> {
     despeckle(&flag, w, h)
 }
 
-/// `[R t]^-1 = [R^T, -R^T t]` of a rigid `cam_from_world`.
-fn invert_rigid(v: &[[f32; 4]; 4]) -> [[f32; 4]; 4] {
-    let mut o = [[0f32; 4]; 4];
+/// Every pixel of `depth` (`[h, w]`) lifted through its centre to camera depth `d` into the
+/// world, `[h * w, 3]`. Not `nemosplat_scene::unproject`: that one rounds in another order, and
+/// its last bits, compounded by the optimisation, move coral_201's novel views by 0.1 dB from
+/// what `docs/BENCHMARKS.md` measured with this one.
+fn lift(cam: &Camera<f32>, depth: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let v = &cam.cam_from_world;
+    let mut m = [[0f32; 4]; 3];
     for a in 0..3 {
         for b in 0..3 {
-            o[a][b] = v[b][a];
+            m[a][b] = v[b][a];
         }
-        o[a][3] = -(0..3).map(|b| v[b][a] * v[b][3]).sum::<f32>();
+        m[a][3] = -(0..3).map(|b| v[b][a] * v[b][3]).sum::<f32>();
     }
-    o[3][3] = 1.0;
-    o
+    let mut out = Vec::with_capacity(3 * w * h);
+    for (q, &d) in depth.iter().enumerate() {
+        let (x, y) = (q % w, q / w);
+        let pc = [
+            (x as f32 + 0.5 - cam.cx) / cam.fx * d,
+            (y as f32 + 0.5 - cam.cy) / cam.fy * d,
+            d,
+        ];
+        out.extend((0..3).map(|a| m[a][0] * pc[0] + m[a][1] * pc[1] + m[a][2] * pc[2] + m[a][3]));
+    }
+    out
 }
 
-/// The world point at camera depth `d` through the centre of pixel `(x, y)`.
-fn unproject(
-    cam: &Camera<f32>,
-    world_from_cam: &[[f32; 4]; 4],
-    x: usize,
-    y: usize,
-    d: f32,
-) -> [f32; 3] {
-    let pc = [
-        (x as f32 + 0.5 - cam.cx) / cam.fx * d,
-        (y as f32 + 0.5 - cam.cy) / cam.fy * d,
-        d,
-    ];
-    let m = world_from_cam;
-    [0, 1, 2].map(|a| m[a][0] * pc[0] + m[a][1] * pc[1] + m[a][2] * pc[2] + m[a][3])
+/// Fitted frame `fitted[fi]`'s new dynamic Gaussians: one for every pixel the static scene
+/// cannot explain ([`unexplained`]), at the pixel's network depth, half a working pixel wide,
+/// opacity 0.9, its water-free colour as the SH DC term.
+fn made_for(pp: &Prepared, fitted: &[usize], fi: usize) -> Gaussians<f32> {
+    let (w, h) = pp.work;
+    let i = fitted[fi];
+    let cam = pp.params.camera(i, w, h);
+    let depth = &pp.frames[i].prior[0];
+    let points = lift(&cam, depth, w, h);
+    let flag = unexplained(pp, fitted, fi, &points);
+    let degree = pp.params.dynamic[i].sh_degree;
+    let k3 = 3 * nemosplat_splat::num_sh_coeffs(degree);
+    let c0 = nemosplat_splat::sh::SH_C0 as f32;
+    let logit = (NEW_OPACITY / (1.0 - NEW_OPACITY)).ln();
+    let mut g = Gaussians::empty(degree);
+    for (q, _) in flag.iter().enumerate().filter(|(_, &f)| f) {
+        let d = depth[q];
+        g.means.extend_from_slice(&points[3 * q..3 * q + 3]);
+        g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
+        let ls = (DYNAMIC_MIN_FOOTPRINT_PX as f32 * d / cam.fx).ln();
+        g.log_scales.extend([ls; 3]);
+        g.opacity_logits.push(logit);
+        let col = water_free(pp, i, q, d);
+        let mut sh = vec![0f32; k3];
+        for c in 0..3 {
+            sh[c] = (col[c] - 0.5) / c0;
+        }
+        g.sh.extend(sh);
+    }
+    g
 }
 
-/// Adds to each fitted frame's dynamic set a Gaussian for every pixel the static scene cannot
-/// explain ([`unexplained`]): at the pixel's network depth, half a working pixel wide, opacity
-/// 0.9, its water-free colour as the SH DC term. Returns how many were added.
+/// Adds to each fitted frame's dynamic set its [`made_for`] Gaussians. Returns how many were
+/// added.
 pub(super) fn unexplained_to_dynamic(pp: &mut Prepared, fitted: &[usize]) -> usize {
-    let (w, _) = pp.work;
-    let made: Vec<(usize, Gaussians<f32>)> = (0..fitted.len())
+    let made: Vec<Gaussians<f32>> = (0..fitted.len())
         .into_par_iter()
-        .map(|fi| {
-            let i = fitted[fi];
-            let flag = unexplained(pp, fitted, fi);
-            let cam = pp.params.camera(i, w, pp.work.1);
-            let world_from_cam = invert_rigid(&cam.cam_from_world);
-            let degree = pp.params.dynamic[i].sh_degree;
-            let k3 = 3 * nemosplat_splat::num_sh_coeffs(degree);
-            let c0 = nemosplat_splat::sh::SH_C0 as f32;
-            let logit = (NEW_OPACITY / (1.0 - NEW_OPACITY)).ln();
-            let mut g = Gaussians::empty(degree);
-            for (q, _) in flag.iter().enumerate().filter(|(_, &f)| f) {
-                let d = pp.frames[i].prior[0][q];
-                let (x, y) = (q % w, q / w);
-                g.means.extend(unproject(&cam, &world_from_cam, x, y, d));
-                g.quats_wxyz.extend([1.0, 0.0, 0.0, 0.0]);
-                let ls = (DYNAMIC_MIN_FOOTPRINT_PX as f32 * d / cam.fx).ln();
-                g.log_scales.extend([ls; 3]);
-                g.opacity_logits.push(logit);
-                let col = water_free(pp, i, q, d);
-                let mut sh = vec![0f32; k3];
-                for c in 0..3 {
-                    sh[c] = (col[c] - 0.5) / c0;
-                }
-                g.sh.extend(sh);
-            }
-            (i, g)
-        })
+        .map(|fi| made_for(pp, fitted, fi))
         .collect();
     let mut added = 0;
-    for (i, g) in made {
+    for (&i, g) in fitted.iter().zip(made) {
         added += g.len();
         if !g.is_empty() {
             let d = &mut pp.params.dynamic[i];
