@@ -5,7 +5,8 @@
 
 use nemosplat_pipeline::refinement::medium_field::MediumField;
 use nemosplat_pipeline::refinement::objective::{
-    blur, frame_loss, ssim_with_grad, MediumView, ObjectiveWeights, Rendered,
+    blur, frame_loss, frame_loss_reference, ssim_with_grad, FrameLoss, MediumView,
+    ObjectiveWeights, Rendered,
 };
 use nemosplat_pipeline::refinement::{
     apply_left, floor_to_footprint, focal_grad, fuse_evidence, open_water, resize_area, Holdout,
@@ -171,6 +172,107 @@ fn objective_gradients_match_finite_differences_in_f64() {
                 fl.d_b_inf[ch]
             );
         }
+    }
+}
+
+/// Every output of a frame loss as bits (the losses' f64s, then each gradient's f32s).
+fn loss_bits(fl: &FrameLoss<f32>) -> Vec<u64> {
+    let mut v: Vec<u64> = [
+        fl.loss,
+        fl.l1,
+        fl.ssim,
+        fl.depth,
+        fl.gray_world,
+        fl.open_water,
+    ]
+    .iter()
+    .map(|x| x.to_bits())
+    .collect();
+    for g in [
+        &fl.d_rgb,
+        &fl.d_alpha,
+        &fl.d_depth_expected,
+        &fl.d_beta_d,
+        &fl.d_beta_b,
+    ] {
+        v.push(g.len() as u64);
+        v.extend(g.iter().map(|x| u64::from(x.to_bits())));
+    }
+    v.extend(fl.d_b_inf.iter().map(|x| u64::from(x.to_bits())));
+    v
+}
+
+#[test]
+fn parallel_objective_gives_the_bits_of_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // Large enough for several parallel tasks (4096 pixels each), odd sizes, some pixels with
+    // no depth (the composition clamps them, the gradients skip them).
+    let (w, h) = (97, 61);
+    let n = w * h;
+    let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let alpha = f(rnd(&mut rng, n, 0.0, 1.0));
+    let rgb: Vec<f32> = f(rnd(&mut rng, 3 * n, 0.0, 1.0))
+        .iter()
+        .enumerate()
+        .map(|(k, v)| v * alpha[k / 3])
+        .collect();
+    let mut depth = f(rnd(&mut rng, n, 0.2, 6.0));
+    for p in (0..n).step_by(13) {
+        depth[p] = if p % 2 == 0 { 0.0 } else { -0.5 };
+    }
+    let mut prior = f(rnd(&mut rng, n, 0.5, 3.0));
+    for p in (0..n).step_by(17) {
+        prior[p] = 0.0;
+    }
+    let (bd, bb) = (
+        f(rnd(&mut rng, 3 * n, 0.02, 0.9)),
+        f(rnd(&mut rng, 3 * n, 0.02, 0.9)),
+    );
+    let mut target = f(rnd(&mut rng, 3 * n, 0.0, 1.0));
+    // Some exact matches: the L1 sign is 0 there.
+    for k in (0..3 * n).step_by(29) {
+        target[k] = rgb[k];
+    }
+    let r = Rendered {
+        width: w,
+        height: h,
+        rgb: &rgb,
+        alpha: &alpha,
+        depth_expected: &depth,
+    };
+    let m = MediumView {
+        beta_d: &bd,
+        beta_b: &bb,
+        b_inf: [0.12f32, 0.31, 0.47],
+    };
+    for wts in [
+        ObjectiveWeights {
+            dssim: 0.2,
+            depth: 0.05,
+            gray_world: 1.0,
+            open_water: 0.1,
+        },
+        ObjectiveWeights {
+            dssim: 0.0,
+            depth: 0.0,
+            gray_world: 0.0,
+            open_water: 0.0,
+        },
+        ObjectiveWeights {
+            dssim: 1.0,
+            depth: 0.3,
+            gray_world: 0.0,
+            open_water: 2.0,
+        },
+    ] {
+        let fast = loss_bits(&frame_loss(&r, &m, &target, &prior, &wts));
+        let reference = loss_bits(&frame_loss_reference(&r, &m, &target, &prior, &wts));
+        assert_eq!(fast.len(), reference.len(), "output sizes differ ({wts:?})");
+        let first = fast.iter().zip(&reference).position(|(a, b)| a != b);
+        assert!(
+            first.is_none(),
+            "bits differ at output entry {first:?} ({wts:?})"
+        );
     }
 }
 

@@ -32,6 +32,27 @@ fn bias_table() -> &'static [(f32, f32)] {
     })
 }
 
+/// One entry's step from its gradient `g` (finite, non-zero) at rate `lr`.
+#[inline(always)]
+fn update(
+    x: &mut f32,
+    m: &mut f32,
+    v: &mut f32,
+    t: &mut u32,
+    g: f32,
+    lr: f32,
+    table: &[(f32, f32)],
+) {
+    if lr == 0.0 {
+        return;
+    }
+    *t = t.saturating_add(1);
+    *m = B1 * *m + (1.0 - B1) * g;
+    *v = B2 * *v + (1.0 - B2) * g * g;
+    let (c1, c2) = table.get(*t as usize).copied().unwrap_or((1.0, 1.0));
+    *x -= lr * (*m * c1) / ((*v * c2).sqrt() + EPS);
+}
+
 impl Adam {
     /// State for `n` parameters.
     pub fn new(n: usize) -> Self {
@@ -59,7 +80,8 @@ impl Adam {
         self.step_with(x, grad, |_| lr);
     }
 
-    /// [`Self::step`] with a learning rate per entry, `lr(index)`.
+    /// [`Self::step`] with a learning rate per entry, `lr(index)` (asked only for entries with
+    /// a gradient).
     pub fn step_with(&mut self, x: &mut [f32], grad: &[f32], lr: impl Fn(usize) -> f32 + Sync) {
         use rayon::prelude::*;
         debug_assert_eq!(
@@ -77,15 +99,48 @@ impl Adam {
             .enumerate()
             .with_min_len(4096)
             .for_each(|(i, (((x, m), v), t))| {
-                let (g, rate) = (grad[i], lr(i));
-                if g == 0.0 || !g.is_finite() || rate == 0.0 {
+                let g = grad[i];
+                if g == 0.0 || !g.is_finite() {
                     return;
                 }
-                *t = t.saturating_add(1);
-                *m = B1 * *m + (1.0 - B1) * g;
-                *v = B2 * *v + (1.0 - B2) * g * g;
-                let (c1, c2) = table.get(*t as usize).copied().unwrap_or((1.0, 1.0));
-                *x -= rate * (*m * c1) / ((*v * c2).sqrt() + EPS);
+                update(x, m, v, t, g, lr(i), table);
+            });
+    }
+
+    /// [`Self::step`] with the learning rate of entry `i` `row_rates[i % row_rates.len()]`: for
+    /// parameters stored a row per Gaussian (SH coefficients) with a rate per column. Walks the
+    /// rows, so no entry computes its column (a division a coefficient, most of the SH
+    /// update's time); the same bits as [`Self::step_with`] with that rate.
+    pub fn step_rows(&mut self, x: &mut [f32], grad: &[f32], row_rates: &[f32]) {
+        use rayon::prelude::*;
+        debug_assert_eq!(
+            x.len(),
+            grad.len(),
+            "Adam: parameter and gradient lengths differ"
+        );
+        let r = row_rates.len().max(1);
+        let n = x.len().min(grad.len()).min(self.m.len());
+        let rows = n / r;
+        if rows * r != n {
+            // Not whole rows (never the case for SH): entry by entry.
+            return self.step_with(x, grad, |i| row_rates[i % r]);
+        }
+        let table = bias_table();
+        x[..n]
+            .par_chunks_mut(r)
+            .zip(self.m[..n].par_chunks_mut(r))
+            .zip(self.v[..n].par_chunks_mut(r))
+            .zip(self.t[..n].par_chunks_mut(r))
+            .zip(grad[..n].par_chunks(r))
+            .with_min_len(4096 / r + 1)
+            .for_each(|((((x, m), v), t), g)| {
+                for j in 0..r {
+                    let (gj, rate) = (g[j], row_rates[j]);
+                    if gj == 0.0 || !gj.is_finite() || rate == 0.0 {
+                        continue;
+                    }
+                    update(&mut x[j], &mut m[j], &mut v[j], &mut t[j], gj, rate, table);
+                }
             });
     }
 
@@ -106,5 +161,50 @@ impl Adam {
         self.m = pick(&self.m);
         self.v = pick(&self.v);
         self.t = t;
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    /// `step_rows` against `step_with` with the column's rate, over several steps with zero,
+    /// non-finite and ordinary gradients and a zero-rate column: every bit of the parameters
+    /// and moments.
+    #[test]
+    fn row_rates_give_the_bits_of_per_entry_rates() {
+        let cols = 12;
+        let rows = 1500;
+        let n = rows * cols;
+        let rates: Vec<f32> = (0..cols)
+            .map(|j| if j >= 9 { 0.0 } else { 1e-3 * (1 + j) as f32 })
+            .collect();
+        let mut xa: Vec<f32> = (0..n)
+            .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let mut xb = xa.clone();
+        let (mut a, mut b) = (Adam::new(n), Adam::new(n));
+        for step in 0..4 {
+            let grad: Vec<f32> = (0..n)
+                .map(|i| match (i + step) % 23 {
+                    0 => 0.0,
+                    1 => f32::NAN,
+                    2 => f32::INFINITY,
+                    k => (k as f32 - 11.0) * 1e-2 * (1.0 + step as f32),
+                })
+                .collect();
+            a.step_rows(&mut xa, &grad, &rates);
+            b.step_with(&mut xb, &grad, |i| rates[i % cols]);
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+        assert_eq!(bits(&xa), bits(&xb), "parameters differ");
+        assert_eq!(bits(&a.m), bits(&b.m), "first moments differ");
+        assert_eq!(bits(&a.v), bits(&b.v), "second moments differ");
+        assert_eq!(a.t, b.t, "step counts differ");
+        assert!(
+            a.t.iter().skip(9).step_by(cols).all(|&t| t == 0),
+            "a zero-rate column was stepped"
+        );
     }
 }

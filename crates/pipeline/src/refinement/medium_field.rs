@@ -86,25 +86,31 @@ impl MediumField {
 
     /// Frame `i`'s per-pixel `(beta_D, beta_B)` at `w x h`, each `[H, W, 3]`.
     pub fn maps(&self, i: usize, w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
+        use rayon::prelude::*;
         let (gh, gw) = self.grid;
         let mut bd = vec![0.0; 3 * w * h];
         let mut bb = vec![0.0; 3 * w * h];
-        for y in 0..h {
-            let (y0, y1, fy) = taps(y, h, gh);
-            for x in 0..w {
-                let (x0, x1, fx) = taps(x, w, gw);
-                for c in 0..3 {
-                    let at = |g: &[f32]| {
-                        let v = |yy: usize, xx: usize| g[3 * (yy * gw + xx) + c];
-                        (1.0 - fy) * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
-                            + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1))
-                    };
-                    let k = 3 * (y * w + x) + c;
-                    bd[k] = (self.log_beta_d[3 * i + c] + at(&self.res_d)).exp();
-                    bb[k] = (self.log_beta_b[3 * i + c] + at(&self.res_b)).exp();
+        // Rows on every core (each pixel's value depends on nothing else: the same bits).
+        let row = (3 * w).max(1);
+        bd.par_chunks_mut(row)
+            .zip(bb.par_chunks_mut(row))
+            .enumerate()
+            .for_each(|(y, (bd, bb))| {
+                let (y0, y1, fy) = taps(y, h, gh);
+                for x in 0..w {
+                    let (x0, x1, fx) = taps(x, w, gw);
+                    for c in 0..3 {
+                        let at = |g: &[f32]| {
+                            let v = |yy: usize, xx: usize| g[3 * (yy * gw + xx) + c];
+                            (1.0 - fy) * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
+                                + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1))
+                        };
+                        let k = 3 * x + c;
+                        bd[k] = (self.log_beta_d[3 * i + c] + at(&self.res_d)).exp();
+                        bb[k] = (self.log_beta_b[3 * i + c] + at(&self.res_b)).exp();
+                    }
                 }
-            }
-        }
+            });
         (bd, bb)
     }
 

@@ -559,16 +559,14 @@ fn step_gaussians(
     // SH above the active degree stays put; the rest learns at 1/20 of the DC rate (3DGS).
     let gsh = &gr.sh[3 * k * offset..3 * k * (offset + n)];
     let (dc, rest) = (rates.sh_dc, rates.sh_rest);
-    st.sh.step_with(&mut g.sh, gsh, |i| {
-        let j = (i / 3) % k;
-        if j >= ka {
-            0.0
-        } else if j == 0 {
-            dc
-        } else {
-            rest
-        }
-    });
+    let row_rates: Vec<f32> = (0..3 * k)
+        .map(|i| match i / 3 {
+            j if j >= ka => 0.0,
+            0 => dc,
+            _ => rest,
+        })
+        .collect();
+    st.sh.step_rows(&mut g.sh, gsh, &row_rates);
     for i in 0..n {
         let s = &gr.screen[offset + i];
         let gx = s.mean2d[0] * ndc.0;

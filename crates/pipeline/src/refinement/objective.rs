@@ -230,7 +230,173 @@ fn depth_pixels<T: Real>(r: &Rendered<'_, T>, prior: &[T]) -> Vec<usize> {
 
 /// The loss of frame `r` against `target: [H, W, 3]` through medium `m`, with the depth prior
 /// `prior: [H, W]` (<= 0 where the network saw no surface), and its vector-Jacobian product.
+///
+/// The bits of [`frame_loss_reference`]: the per-pixel work runs on every core, each
+/// transmittance `e^{-beta z}` is computed once and reused by the composition, its gradient
+/// and the open-water prior (the reference evaluates each up to three times), and every sum
+/// over the pixels (L1, `d B_inf`, the priors' totals) is still added in pixel order, on one
+/// core, from the same terms.
 pub fn frame_loss<T: Real>(
+    r: &Rendered<'_, T>,
+    m: &MediumView<'_, T>,
+    target: &[T],
+    prior: &[T],
+    wts: &ObjectiveWeights,
+) -> FrameLoss<T> {
+    let n = r.width * r.height;
+    let (pred, ed, eb) = compose_with_transmittance(r, m);
+    let lam = T::c(wts.dssim);
+    let inv = T::one() / T::c((3 * n) as f64);
+    let mut g: Vec<T> = pred
+        .par_iter()
+        .zip(target.par_iter())
+        .with_min_len(PAR_MIN)
+        .map(|(&a, &b)| {
+            let d = a - b;
+            let s = if d > T::zero() {
+                T::one()
+            } else if d < T::zero() {
+                -T::one()
+            } else {
+                T::zero()
+            };
+            (T::one() - lam) * s * inv
+        })
+        .collect();
+    let mut l1 = 0.0;
+    for (&a, &b) in pred.iter().zip(target) {
+        l1 += (a - b).abs().f64();
+    }
+    l1 /= (3 * n) as f64;
+    let mut ssim = 1.0;
+    if wts.dssim > 0.0 {
+        let (s, gs) = ssim_with_grad(&pred, target, r.width, r.height);
+        ssim = s.f64();
+        g.par_iter_mut()
+            .zip(gs.par_iter())
+            .with_min_len(PAR_MIN)
+            .for_each(|(gi, &v)| *gi = *gi - lam * v);
+    }
+    let mut out = FrameLoss {
+        loss: (1.0 - wts.dssim) * l1 + wts.dssim * (1.0 - ssim),
+        l1,
+        ssim,
+        depth: 0.0,
+        gray_world: 0.0,
+        open_water: 0.0,
+        d_rgb: vec![T::zero(); 3 * n],
+        d_alpha: vec![T::zero(); n],
+        d_depth_expected: vec![T::zero(); n],
+        d_beta_d: vec![T::zero(); 3 * n],
+        d_beta_b: vec![T::zero(); 3 * n],
+        d_b_inf: [T::zero(); 3],
+    };
+    // Per pixel, the reference's loop body; its `d B_inf` terms kept to be summed in order.
+    let mut binf_terms = vec![T::zero(); 3 * n];
+    out.d_rgb
+        .par_chunks_mut(3)
+        .zip(out.d_alpha.par_iter_mut())
+        .zip(out.d_depth_expected.par_iter_mut())
+        .zip(out.d_beta_d.par_chunks_mut(3))
+        .zip(out.d_beta_b.par_chunks_mut(3))
+        .zip(binf_terms.par_chunks_mut(3))
+        .enumerate()
+        .with_min_len(PAR_MIN / 3)
+        .for_each(|(p, (((((d_rgb, d_alpha), d_depth), d_bd), d_bb), binf))| {
+            let zr = r.depth_expected[p];
+            let z = zr.max(T::zero());
+            let a = r.alpha[p];
+            let mut dz = T::zero();
+            for c in 0..3 {
+                let k = 3 * p + c;
+                let (bd, bb, b) = (m.beta_d[k], m.beta_b[k], m.b_inf[c]);
+                let (edk, ebk) = (ed[k], eb[k]);
+                let gk = g[k];
+                d_rgb[c] = gk * edk;
+                *d_alpha = *d_alpha - gk * b * ebk;
+                dz = dz + gk * (-bd * r.rgb[k] * edk + b * a * bb * ebk);
+                d_bd[c] = gk * (-z * r.rgb[k] * edk);
+                d_bb[c] = gk * (b * a * z * ebk);
+                binf[c] = gk * (T::one() - a * ebk);
+            }
+            if zr > T::zero() {
+                *d_depth = dz;
+            }
+        });
+    for t in binf_terms.chunks_exact(3) {
+        for c in 0..3 {
+            out.d_b_inf[c] = out.d_b_inf[c] + t[c];
+        }
+    }
+    if wts.gray_world > 0.0 {
+        add_gray_world(r, T::c(wts.gray_world), &mut out);
+        out.loss += wts.gray_world * out.gray_world;
+    }
+    if wts.open_water > 0.0 {
+        add_open_water_with(r, m, &eb, T::c(wts.open_water), &mut out);
+        out.loss += wts.open_water * out.open_water;
+    }
+    if wts.depth > 0.0 {
+        add_depth_prior(r, prior, wts.depth, &mut out);
+    }
+    out
+}
+
+/// Pixels a parallel pass hands each task at least.
+const PAR_MIN: usize = 4096;
+
+/// [`compose`] on every core, with the transmittances `e^{-beta_D z}` and `e^{-beta_B z}`
+/// (`[H, W, 3]` each) it used.
+fn compose_with_transmittance<T: Real>(
+    r: &Rendered<'_, T>,
+    m: &MediumView<'_, T>,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let n = r.width * r.height;
+    let mut out = vec![T::zero(); 3 * n];
+    let mut ed = vec![T::zero(); 3 * n];
+    let mut eb = vec![T::zero(); 3 * n];
+    out.par_chunks_mut(3)
+        .zip(ed.par_chunks_mut(3))
+        .zip(eb.par_chunks_mut(3))
+        .enumerate()
+        .with_min_len(PAR_MIN / 3)
+        .for_each(|(p, ((o, e_d), e_b))| {
+            let z = r.depth_expected[p].max(T::zero());
+            for c in 0..3 {
+                let k = 3 * p + c;
+                e_d[c] = (-m.beta_d[k] * z).exp();
+                e_b[c] = (-m.beta_b[k] * z).exp();
+                o[c] = r.rgb[k] * e_d[c] + m.b_inf[c] * (T::one() - r.alpha[p] * e_b[c]);
+            }
+        });
+    (out, ed, eb)
+}
+
+/// The scale-invariant log-depth prior into `out.depth` and `out.loss` (times `weight`), its
+/// gradient added to `d_depth_expected`.
+fn add_depth_prior<T: Real>(r: &Rendered<'_, T>, prior: &[T], weight: f64, out: &mut FrameLoss<T>) {
+    let px = depth_pixels(r, prior);
+    if px.len() <= 1 {
+        return;
+    }
+    let d: Vec<T> = px
+        .iter()
+        .map(|&p| r.depth_expected[p].ln() - prior[p].ln())
+        .collect();
+    let k = T::c(px.len() as f64);
+    let mean = d.iter().copied().sum::<T>() / k;
+    let var = d.iter().map(|&v| (v - mean) * (v - mean)).sum::<T>() / k;
+    out.depth = var.f64();
+    out.loss += weight * out.depth;
+    let wd = T::c(weight);
+    for (&p, &v) in px.iter().zip(&d) {
+        out.d_depth_expected[p] =
+            out.d_depth_expected[p] + wd * T::c(2.0) * (v - mean) / (k * r.depth_expected[p]);
+    }
+}
+
+/// [`frame_loss`] one pixel after another (the reference it is tested against).
+pub fn frame_loss_reference<T: Real>(
     r: &Rendered<'_, T>,
     m: &MediumView<'_, T>,
     target: &[T],
@@ -360,6 +526,51 @@ fn add_gray_world<T: Real>(r: &Rendered<'_, T>, w: T, out: &mut FrameLoss<T>) {
         }
         out.d_alpha[p] = out.d_alpha[p] + w * d_area;
     }
+}
+
+/// [`add_open_water`] from the transmittances `eb = e^{-beta_B z}` ([`compose_with_transmittance`]),
+/// its per-pixel work on every core and its total summed in pixel order.
+fn add_open_water_with<T: Real>(
+    r: &Rendered<'_, T>,
+    m: &MediumView<'_, T>,
+    eb: &[T],
+    w: T,
+    out: &mut FrameLoss<T>,
+) {
+    let n = r.width * r.height;
+    let inv = T::one() / T::c(n as f64);
+    let third = T::one() / T::c(3.0);
+    let mut terms = vec![T::zero(); n];
+    out.d_alpha
+        .par_iter_mut()
+        .zip(out.d_depth_expected.par_iter_mut())
+        .zip(out.d_beta_b.par_chunks_mut(3))
+        .zip(terms.par_iter_mut())
+        .enumerate()
+        .with_min_len(PAR_MIN)
+        .for_each(|(p, (((d_alpha, d_depth), d_bb), term))| {
+            let zr = r.depth_expected[p];
+            let z = zr.max(T::zero());
+            let a = r.alpha[p];
+            let e = [eb[3 * p], eb[3 * p + 1], eb[3 * p + 2]];
+            let h = T::one() - third * (e[0] + e[1] + e[2]);
+            *term = a * h * inv;
+            *d_alpha = *d_alpha + w * h * inv;
+            let mut dz = T::zero();
+            for c in 0..3 {
+                let k = 3 * p + c;
+                dz = dz + third * m.beta_b[k] * e[c];
+                d_bb[c] = d_bb[c] + w * a * third * z * e[c] * inv;
+            }
+            if zr > T::zero() {
+                *d_depth = *d_depth + w * a * dz * inv;
+            }
+        });
+    let mut total = 0.0;
+    for t in &terms {
+        total += t.f64();
+    }
+    out.open_water = total;
 }
 
 /// `L_ow = mean_p alpha_p h_p` into `out.open_water`, and its gradient times `w` added to
