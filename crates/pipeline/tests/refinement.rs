@@ -123,36 +123,28 @@ fn clone_case(c: &Case) -> Case {
     }
 }
 
+/// Objective weights that switch each term on and off: rendering loss only, everything, D-SSIM
+/// alone, the water priors alone.
+fn weight_sets() -> [ObjectiveWeights; 4] {
+    let w = |dssim, depth, gray_world, open_water| ObjectiveWeights {
+        dssim,
+        depth,
+        gray_world,
+        open_water,
+    };
+    [
+        w(0.0, 0.0, 0.0, 0.0),
+        w(0.2, 0.3, 0.7, 0.4),
+        w(1.0, 0.0, 0.0, 0.0),
+        w(0.0, 0.0, 2.0, 3.0),
+    ]
+}
+
 #[test]
 fn objective_gradients_match_finite_differences_in_f64() {
     let c = case(3);
     // L1 is not differentiable at 0; the random target keeps every residual far from it.
-    for wts in [
-        ObjectiveWeights {
-            dssim: 0.0,
-            depth: 0.0,
-            gray_world: 0.0,
-            open_water: 0.0,
-        },
-        ObjectiveWeights {
-            dssim: 0.2,
-            depth: 0.3,
-            gray_world: 0.7,
-            open_water: 0.4,
-        },
-        ObjectiveWeights {
-            dssim: 1.0,
-            depth: 0.0,
-            gray_world: 0.0,
-            open_water: 0.0,
-        },
-        ObjectiveWeights {
-            dssim: 0.0,
-            depth: 0.0,
-            gray_world: 2.0,
-            open_water: 3.0,
-        },
-    ] {
+    for wts in weight_sets() {
         let fl = evaluate(&c, &wts);
         check("rgb", &c, &wts, |c| &mut c.rgb, &fl.d_rgb);
         check("alpha", &c, &wts, |c| &mut c.alpha, &fl.d_alpha);
@@ -245,26 +237,7 @@ fn parallel_objective_gives_the_bits_of_the_reference() {
         beta_b: &bb,
         b_inf: [0.12f32, 0.31, 0.47],
     };
-    for wts in [
-        ObjectiveWeights {
-            dssim: 0.2,
-            depth: 0.05,
-            gray_world: 1.0,
-            open_water: 0.1,
-        },
-        ObjectiveWeights {
-            dssim: 0.0,
-            depth: 0.0,
-            gray_world: 0.0,
-            open_water: 0.0,
-        },
-        ObjectiveWeights {
-            dssim: 1.0,
-            depth: 0.3,
-            gray_world: 0.0,
-            open_water: 2.0,
-        },
-    ] {
+    for wts in weight_sets() {
         let fast = loss_bits(&frame_loss(&r, &m, &target, &prior, &wts));
         let reference = loss_bits(&frame_loss_reference(&r, &m, &target, &prior, &wts));
         assert_eq!(fast.len(), reference.len(), "output sizes differ ({wts:?})");

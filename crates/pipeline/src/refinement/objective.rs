@@ -219,6 +219,27 @@ pub struct FrameLoss<T> {
     pub d_b_inf: [T; 3],
 }
 
+impl<T: Real> FrameLoss<T> {
+    /// The rendering loss `(1 - lambda) L1 + lambda (1 - SSIM)` of `n` pixels with every
+    /// gradient zero and no prior yet.
+    fn rendering(n: usize, l1: f64, ssim: f64, dssim: f64) -> Self {
+        FrameLoss {
+            loss: (1.0 - dssim) * l1 + dssim * (1.0 - ssim),
+            l1,
+            ssim,
+            depth: 0.0,
+            gray_world: 0.0,
+            open_water: 0.0,
+            d_rgb: vec![T::zero(); 3 * n],
+            d_alpha: vec![T::zero(); n],
+            d_depth_expected: vec![T::zero(); n],
+            d_beta_d: vec![T::zero(); 3 * n],
+            d_beta_b: vec![T::zero(); 3 * n],
+            d_b_inf: [T::zero(); 3],
+        }
+    }
+}
+
 /// Pixels the depth prior reads: surface (alpha >= 0.5) with a positive depth on both sides.
 fn depth_pixels<T: Real>(r: &Rendered<'_, T>, prior: &[T]) -> Vec<usize> {
     (0..r.width * r.height)
@@ -277,20 +298,7 @@ pub fn frame_loss<T: Real>(
             .with_min_len(PAR_MIN)
             .for_each(|(gi, &v)| *gi = *gi - lam * v);
     }
-    let mut out = FrameLoss {
-        loss: (1.0 - wts.dssim) * l1 + wts.dssim * (1.0 - ssim),
-        l1,
-        ssim,
-        depth: 0.0,
-        gray_world: 0.0,
-        open_water: 0.0,
-        d_rgb: vec![T::zero(); 3 * n],
-        d_alpha: vec![T::zero(); n],
-        d_depth_expected: vec![T::zero(); n],
-        d_beta_d: vec![T::zero(); 3 * n],
-        d_beta_b: vec![T::zero(); 3 * n],
-        d_b_inf: [T::zero(); 3],
-    };
+    let mut out = FrameLoss::rendering(n, l1, ssim, wts.dssim);
     // Per pixel, the reference's loop body; its `d B_inf` terms kept to be summed in order.
     let mut binf_terms = vec![T::zero(); 3 * n];
     out.d_rgb
@@ -434,20 +442,7 @@ pub fn frame_loss_reference<T: Real>(
             *gi = *gi - lam * v;
         }
     }
-    let mut out = FrameLoss {
-        loss: (1.0 - wts.dssim) * l1 + wts.dssim * (1.0 - ssim),
-        l1,
-        ssim,
-        depth: 0.0,
-        gray_world: 0.0,
-        open_water: 0.0,
-        d_rgb: vec![T::zero(); 3 * n],
-        d_alpha: vec![T::zero(); n],
-        d_depth_expected: vec![T::zero(); n],
-        d_beta_d: vec![T::zero(); 3 * n],
-        d_beta_b: vec![T::zero(); 3 * n],
-        d_b_inf: [T::zero(); 3],
-    };
+    let mut out = FrameLoss::rendering(n, l1, ssim, wts.dssim);
     for p in 0..n {
         let zr = r.depth_expected[p];
         let z = zr.max(T::zero());
@@ -479,23 +474,7 @@ pub fn frame_loss_reference<T: Real>(
         out.loss += wts.open_water * out.open_water;
     }
     if wts.depth > 0.0 {
-        let px = depth_pixels(r, prior);
-        if px.len() > 1 {
-            let d: Vec<T> = px
-                .iter()
-                .map(|&p| r.depth_expected[p].ln() - prior[p].ln())
-                .collect();
-            let k = T::c(px.len() as f64);
-            let mean = d.iter().copied().sum::<T>() / k;
-            let var = d.iter().map(|&v| (v - mean) * (v - mean)).sum::<T>() / k;
-            out.depth = var.f64();
-            out.loss += wts.depth * out.depth;
-            let wd = T::c(wts.depth);
-            for (&p, &v) in px.iter().zip(&d) {
-                out.d_depth_expected[p] = out.d_depth_expected[p]
-                    + wd * T::c(2.0) * (v - mean) / (k * r.depth_expected[p]);
-            }
-        }
+        add_depth_prior(r, prior, wts.depth, &mut out);
     }
     out
 }
