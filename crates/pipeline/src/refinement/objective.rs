@@ -240,6 +240,19 @@ impl<T: Real> FrameLoss<T> {
     }
 }
 
+/// `scale * sign(d)` (0 at 0): the L1 term's derivative at residual `d`.
+#[inline(always)]
+fn l1_grad<T: Real>(d: T, scale: T) -> T {
+    let s = if d > T::zero() {
+        T::one()
+    } else if d < T::zero() {
+        -T::one()
+    } else {
+        T::zero()
+    };
+    scale * s
+}
+
 /// Pixels the depth prior reads: surface (alpha >= 0.5) with a positive depth on both sides.
 fn depth_pixels<T: Real>(r: &Rendered<'_, T>, prior: &[T]) -> Vec<usize> {
     (0..r.width * r.height)
@@ -272,17 +285,7 @@ pub fn frame_loss<T: Real>(
         .par_iter()
         .zip(target.par_iter())
         .with_min_len(PAR_MIN)
-        .map(|(&a, &b)| {
-            let d = a - b;
-            let s = if d > T::zero() {
-                T::one()
-            } else if d < T::zero() {
-                -T::one()
-            } else {
-                T::zero()
-            };
-            (T::one() - lam) * s * inv
-        })
+        .map(|(&a, &b)| l1_grad(a - b, (T::one() - lam) * inv))
         .collect();
     let mut l1 = 0.0;
     for (&a, &b) in pred.iter().zip(target) {
@@ -423,14 +426,7 @@ pub fn frame_loss_reference<T: Real>(
         .map(|(&a, &b)| {
             let d = a - b;
             l1 += d.abs().f64();
-            let s = if d > T::zero() {
-                T::one()
-            } else if d < T::zero() {
-                -T::one()
-            } else {
-                T::zero()
-            };
-            (T::one() - lam) * s * inv
+            l1_grad(d, (T::one() - lam) * inv)
         })
         .collect();
     l1 /= (3 * n) as f64;
