@@ -353,9 +353,9 @@ pub struct RefineFlags {
     /// their defaults); the flags below override it.
     #[arg(long)]
     pub refine_config: Option<PathBuf>,
-    /// Refinement steps (one frame each) [default: 1050, half of them at half size: ~90 s end
-    /// to end for 48 frames at 320x240 on the 2-core Zen 4 of docs/BENCHMARKS.md in its fast
-    /// hours, over 180 s in its slow ones; 700 takes two thirds of the refinement's time].
+    /// Refinement steps (one frame each) [default: 1400, half of them at half size: ~124 s end
+    /// to end for 48 frames at 320x240 on the 2-core Zen 4 of docs/BENCHMARKS.md in an
+    /// ordinary hour, over 180 s in its slow ones; 1050 takes 70 % of the refinement's time].
     #[arg(long)]
     pub refine_steps: Option<usize>,
     /// Stop the refinement after this many seconds.

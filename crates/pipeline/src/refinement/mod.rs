@@ -142,11 +142,12 @@ impl Holdout {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RefineConfig {
-    /// Optimisation steps (one frame each). 1050 since 2026-12-21 (700 before): on coral_201
-    /// (`refine` of the feed-forward, with `densify_grad` 1e-4) 700 / 1050 / 1400 steps gave
-    /// novel views 31.28 / 31.69 / 31.94 dB, LPIPS 0.233 / 0.192 / 0.171, J_GS 13.54 / 13.97 /
-    /// 14.24 dB in 49 / 73 / 100 s; 1400 took 141-200 s end to end, over the 180 s target in
-    /// the VM's slow hours (`docs/BENCHMARKS.md`).
+    /// Optimisation steps (one frame each). 1400 since 2026-12-22 (1050 from 2026-12-21, 700
+    /// before): on the six held-out sequences (`reconstruct --refine`, split update
+    /// `to_dynamic`) 1050 / 1400 steps gave novel views 32.75 / 33.00 dB, LPIPS 0.088 / 0.078
+    /// (the copy's 0.080), J_GS 17.39 / 17.56 dB, mask IoU 0.573 / 0.574; after the faster
+    /// objective and updates of that day 1400 steps cost what 1050 did before them
+    /// (`docs/BENCHMARKS.md`).
     pub steps: usize,
     /// Stop after this many seconds even if steps remain.
     pub time_limit_s: Option<f64>,
@@ -176,7 +177,7 @@ pub struct RefineConfig {
     pub lr_scale: f64,
     /// A further factor on the dynamic Gaussians' rates (all of them, means included): each
     /// frame's dynamic set is stepped only when its frame is drawn, about `steps / frames`
-    /// times (22 at the defaults for 48 frames), where the static set is stepped every step.
+    /// times (29 at the defaults for 48 frames), where the static set is stepped every step.
     /// 3, measured at 700 steps on boulder_201 (`reconstruct --refine`): novel views 32.54 -> 33.06 dB, LPIPS
     /// 0.122 -> 0.116, J_GS 18.00 -> 18.13 dB (`docs/BENCHMARKS.md`).
     pub dynamic_lr_scale: f64,
@@ -236,7 +237,7 @@ pub struct RefineConfig {
 impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
-            steps: 1050,
+            steps: 1400,
             time_limit_s: None,
             seed: 0,
             max_width: 320,
