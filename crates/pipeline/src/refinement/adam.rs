@@ -120,11 +120,6 @@ impl Adam {
         );
         let r = row_rates.len().max(1);
         let n = x.len().min(grad.len()).min(self.m.len());
-        let rows = n / r;
-        if rows * r != n {
-            // Not whole rows (never the case for SH): entry by entry.
-            return self.step_with(x, grad, |i| row_rates[i % r]);
-        }
         let table = bias_table();
         x[..n]
             .par_chunks_mut(r)
@@ -134,12 +129,20 @@ impl Adam {
             .zip(grad[..n].par_chunks(r))
             .with_min_len(4096 / r + 1)
             .for_each(|((((x, m), v), t), g)| {
-                for j in 0..r {
-                    let (gj, rate) = (g[j], row_rates[j]);
-                    if gj == 0.0 || !gj.is_finite() || rate == 0.0 {
+                // A last, shorter row (when `n` is not whole rows) has the first columns' rates.
+                for j in 0..g.len() {
+                    if g[j] == 0.0 || !g[j].is_finite() {
                         continue;
                     }
-                    update(&mut x[j], &mut m[j], &mut v[j], &mut t[j], gj, rate, table);
+                    update(
+                        &mut x[j],
+                        &mut m[j],
+                        &mut v[j],
+                        &mut t[j],
+                        g[j],
+                        row_rates[j],
+                        table,
+                    );
                 }
             });
     }
